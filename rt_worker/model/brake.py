@@ -1,0 +1,46 @@
+"""Friction brake after Margolis' fixed-causality stick-slip model (DESIGN 3.4).
+
+Slipping, the brake is a nonlinear resistor T = T_cap w/(|w| + eps). Near zero speed it becomes a
+spring and damper T = k phi + b w (dphi/dt = w), entered with phi chosen so the torque is continuous
+and left when |T| exceeds the static limit. The causality never switches (torque is always a function
+of the wheel's state), which is what keeps it cheap and stable at 250 us, and a braked car on a grade
+holds with phi constant instead of creeping.
+"""
+
+from numba import njit
+
+from rt_worker.params import Param, ParamSpec
+
+SPEC = ParamSpec("brake", [
+    Param("front_torque_max_nm", "N m", 0.0, 20000.0, "torque per front wheel at full brake demand"),
+    Param("rear_torque_max_nm", "N m", 0.0, 20000.0, "torque of the lumped rear axle at full demand"),
+    Param("static_to_dynamic", "-", 1.0, 2.0, "static / dynamic friction ratio"),
+    Param("eps_rad_s", "rad/s", 1e-4, 1.0, "regularisation of the slipping resistor"),
+    Param("stick_speed_rad_s", "rad/s", 1e-3, 5.0, "enter stick below this wheel speed"),
+    Param("stick_stiffness_nm_rad", "N m/rad", 1e2, 1e7, "k of the stuck brake"),
+    Param("stick_damping_nm_s_rad", "N m s/rad", 0.0, 1e5, "b of the stuck brake"),
+], __name__)
+
+# per-wheel state layout
+S_STUCK = 0
+S_PHI = 1
+N_STATE = 2
+
+
+@njit(cache=True)
+def torque(p, x, w, cap_nm, dt):
+    """Brake torque opposing wheel speed w [rad/s] at capacity cap_nm; advances the stick state."""
+    if cap_nm <= 0.0:
+        x[S_STUCK] = 0.0
+        return 0.0
+    if x[S_STUCK] > 0.5:
+        x[S_PHI] += w * dt
+        t = p.stick_stiffness_nm_rad * x[S_PHI] + p.stick_damping_nm_s_rad * w
+        if abs(t) <= p.static_to_dynamic * cap_nm:
+            return t
+        x[S_STUCK] = 0.0   # breaks away: back to the resistor
+    t = cap_nm * w / (abs(w) + p.eps_rad_s)
+    if abs(w) < p.stick_speed_rad_s:
+        x[S_STUCK] = 1.0
+        x[S_PHI] = (t - p.stick_damping_nm_s_rad * w) / p.stick_stiffness_nm_rad
+    return t

@@ -1,0 +1,100 @@
+"""Mean-torque engine (DESIGN 3.1): steady-state map over speed and pedal, a 2nd-order lag for manifold
+filling and combustion delay, linear friction C_e*w, and the inertia compensation of paper eq. 2.
+
+The torque pulse is not computed here: the RT model sends only the mean torque and the modulation
+factors; the pulse shapes live in the drive as crank-angle maps (torque_pulse.py, bench/input_dyno.py).
+"""
+
+import numpy as np
+from numba import njit
+
+from rt_worker.params import Param, ParamSpec, require_increasing
+
+SPEC = ParamSpec("engine", [
+    Param("inertia_kg_m2", "kg m^2", 0.01, 2.0, "J_e, crank train and flywheel of the emulated engine"),
+    Param("friction_nm_s_rad", "N m s/rad", 0.0, 1.0, "C_e, linear friction"),
+    Param("lag_natural_freq_hz", "Hz", 0.5, 100.0, "omega_n of the mean-torque 2nd-order lag"),
+    Param("lag_damping", "-", 0.3, 2.0, "zeta of the mean-torque 2nd-order lag"),
+    Param("idle_speed_rpm", "rpm", 300.0, 1500.0, "idle speed target"),
+    Param("redline_rpm", "rpm", 3000.0, 9000.0, "fuel cut above this speed"),
+    Param("map_speed_rpm", "rpm", 0.0, 10000.0, "breakpoints of the torque map", "n"),
+    Param("full_load_torque_nm", "N m", 0.0, 2000.0, "wide-open-throttle torque", "same:map_speed_rpm"),
+    Param("motoring_torque_nm", "N m", -500.0, 0.0, "closed-pedal (motoring) torque excluding C_e*w",
+          "same:map_speed_rpm"),
+    Param("pedal_progression", "-", 0.5, 3.0, "pedal curve exponent: torque share = pedal^k"),
+    Param("displacement_l", "L", 0.5, 10.0, "swept volume, for documentation and the pulse model"),
+    Param("bore_m", "m", 0.05, 0.15, "cylinder bore"),
+    Param("stroke_m", "m", 0.05, 0.15, "piston stroke"),
+    Param("conrod_m", "m", 0.08, 0.3, "connecting-rod length"),
+    Param("reciprocating_mass_kg", "kg", 0.1, 3.0, "reciprocating mass per cylinder"),
+    Param("cylinders", "-", 4.0, 4.0, "cylinder count (the pulse maps are for an inline-4)"),
+], __name__)
+
+
+def validate(p, source):
+    require_increasing(p, "map_speed_rpm", source)
+
+
+# state layout
+S_TORQUE = 0        # mean indicated torque T_e after the lag [N m]
+S_TORQUE_RATE = 1   # its derivative [N m/s]
+N_STATE = 2
+
+RAD_S_PER_RPM = np.pi / 30.0
+
+
+@njit(cache=True)
+def interp(x, xp, fp):
+    """Linear interpolation with clamped ends; no allocation."""
+    n = xp.shape[0]
+    if x <= xp[0]:
+        return fp[0]
+    if x >= xp[n - 1]:
+        return fp[n - 1]
+    lo = 0
+    hi = n - 1
+    while hi - lo > 1:
+        mid = (lo + hi) >> 1
+        if xp[mid] <= x:
+            lo = mid
+        else:
+            hi = mid
+    w = (x - xp[lo]) / (xp[hi] - xp[lo])
+    return fp[lo] + w * (fp[hi] - fp[lo])
+
+
+@njit(cache=True)
+def map_torque(p, speed_rad_s, pedal):
+    """Steady-state torque T_map(w, pedal) [N m]; fuel cut above the redline."""
+    rpm = speed_rad_s / RAD_S_PER_RPM
+    t_full = interp(rpm, p.map_speed_rpm, p.full_load_torque_nm)
+    t_mot = interp(rpm, p.map_speed_rpm, p.motoring_torque_nm)
+    if rpm > p.redline_rpm or pedal <= 0.0:
+        return t_mot
+    share = min(pedal, 1.0) ** p.pedal_progression
+    return t_mot + share * (t_full - t_mot)
+
+
+@njit(cache=True)
+def step(p, x, torque_request_nm, dt):
+    """Advance the 2nd-order lag towards the requested torque (semi-implicit, stable at any dt used)."""
+    wn = 2.0 * np.pi * p.lag_natural_freq_hz
+    acc = wn * wn * (torque_request_nm - x[S_TORQUE]) - 2.0 * p.lag_damping * wn * x[S_TORQUE_RATE]
+    x[S_TORQUE_RATE] += dt * acc
+    x[S_TORQUE] += dt * x[S_TORQUE_RATE]
+    return x[S_TORQUE]
+
+
+@njit(cache=True)
+def torque_setpoint(p, torque_mean_nm, speed_rad_s, shaft_torque_meas_nm, motor_inertia_kg_m2):
+    """Input-dyno mean torque setpoint, paper eq. 2, with a model-based causal dw/dt estimate.
+
+    dw/dt = (T_e - C_e w - T_shaft)/J_e is the acceleration the emulated engine would have. The dyno
+    rotor (J_motor) sits on the same shaft, so commanding T_e - C_e w + (J_motor - J_e) dw/dt makes
+    J_motor dw/dt = T_set - T_shaft = (J_motor/J_e)(T_e - C_e w - T_shaft): the bench accelerates like
+    an engine of inertia J_e. Unlike a filtered derivative of measured speed it has no lag and no
+    noise gain; its only error is the one-tick age of the shaft torque.
+    """
+    net = torque_mean_nm - p.friction_nm_s_rad * speed_rad_s
+    accel_est = (net - shaft_torque_meas_nm) / p.inertia_kg_m2
+    return net + (motor_inertia_kg_m2 - p.inertia_kg_m2) * accel_est

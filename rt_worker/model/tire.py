@@ -1,0 +1,100 @@
+"""Longitudinal tire: elastic band with relaxation length (DESIGN 3.4), valid at v = 0 and in reverse.
+
+Slip speed v_s = r_e w - v_x; band deflection du/dt = v_s - (|v_x|/sigma) u; the band's slip is u/sigma
+and the force F_x = F_z mu(u/sigma). At v_x = 0 the band is a pure spring, so slip stays defined and a
+stopped tire holds a force without creeping. mu(slip) is Burckhardt's curve; a road's peak mu selects
+it by blending the two neighbouring reference surfaces (ice, snow, wet, dry), so a schedule of
+mu values gives the right curve shape (ice peaks at tiny slip, dry asphalt near 17 %).
+"""
+
+import numpy as np
+from numba import njit
+
+from rt_worker.params import Param, ParamError, ParamSpec
+
+SPEC = ParamSpec("tire", [
+    Param("relaxation_length_m", "m", 0.01, 2.0, "sigma, relaxation length of the elastic band"),
+    Param("slip_max", "-", 0.2, 5.0, "band slip beyond which the tread slides (deflection limit)"),
+    Param("burckhardt_c1", "-", 0.0, 2.0, "Burckhardt c1 per surface (ice, snow, wet, dry)", 4),
+    Param("burckhardt_c2", "-", 1.0, 1000.0, "Burckhardt c2 per surface", 4),
+    Param("burckhardt_c3", "-", 0.0, 2.0, "Burckhardt c3 per surface", 4),
+], __name__)
+
+
+def validate(p, source):
+    peaks = np.array([surface_peak(p, i) for i in range(4)])
+    if np.any(np.diff(peaks) <= 0):
+        raise ParamError(f"{source}: surfaces must be ordered by rising peak mu, got {peaks}")
+
+
+@njit(cache=True)
+def surface_mu(p, i, s):
+    """Burckhardt mu of surface i at slip magnitude s (clamped to the sliding limit)."""
+    s = min(abs(s), 1.0)
+    return p.burckhardt_c1[i] * (1.0 - np.exp(-p.burckhardt_c2[i] * s)) - p.burckhardt_c3[i] * s
+
+
+@njit(cache=True)
+def surface_peak(p, i):
+    c1 = p.burckhardt_c1[i]
+    c2 = p.burckhardt_c2[i]
+    c3 = p.burckhardt_c3[i]
+    if c3 <= 0.0 or c1 * c2 <= c3:
+        return surface_mu(p, i, 1.0)
+    s_peak = min(np.log(c1 * c2 / c3) / c2, 1.0)
+    return surface_mu(p, i, s_peak)
+
+
+@njit(cache=True)
+def mu(p, slip, mu_peak):
+    """Signed friction coefficient at band slip `slip` on a road of peak friction `mu_peak`."""
+    lo = 0
+    while lo < 2 and surface_peak(p, lo + 1) < mu_peak:
+        lo += 1
+    pa = surface_peak(p, lo)
+    pb = surface_peak(p, lo + 1)
+    if mu_peak <= pa:          # below ice: scale the ice curve
+        m = surface_mu(p, lo, slip) * mu_peak / pa
+    elif mu_peak >= pb:        # above dry: scale the dry curve
+        m = surface_mu(p, lo + 1, slip) * mu_peak / pb
+    else:
+        w = (mu_peak - pa) / (pb - pa)
+        m = (1.0 - w) * surface_mu(p, lo, slip) + w * surface_mu(p, lo + 1, slip)
+    return m if slip >= 0.0 else -m
+
+
+@njit(cache=True)
+def band_step(p, u, slip_speed, v_x, dt):
+    """New band deflection; the relaxation term is implicit so it is stable at any speed."""
+    u = (u + dt * slip_speed) / (1.0 + dt * abs(v_x) / p.relaxation_length_m)
+    lim = p.slip_max * p.relaxation_length_m
+    return min(max(u, -lim), lim)
+
+
+@njit(cache=True)
+def deflection_for_force(p, force, f_z, mu_peak):
+    """Inverse of the force law on its rising branch: the band state that carries `force` (a reset
+    from ROLL to SLIP keeps the force continuous). Bisection, no allocation."""
+    if f_z <= 0.0:
+        return 0.0
+    target = min(abs(force) / f_z, 0.999 * mu_peak)
+    lo = 0.0
+    hi = 1.0
+    # the rising branch ends at the peak; find it coarsely first
+    s_peak = 1.0
+    best = 0.0
+    for k in range(1, 41):
+        s = k / 40.0
+        m = mu(p, s, mu_peak)
+        if m > best:
+            best = m
+            s_peak = s
+    hi = s_peak
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        if mu(p, mid, mu_peak) < target:
+            lo = mid
+        else:
+            hi = mid
+    u = 0.5 * (lo + hi) * p.relaxation_length_m
+    return u if force >= 0.0 else -u

@@ -1,0 +1,206 @@
+"""Engine torque pulse (ETP): crank-angle maps and their run-time playback (DESIGN 3.2, paper section C).
+
+The RT model sends only the mean torque and the modulation factors (omega^2 for inertia, k_c for
+combustion) over the 4 kHz link; the drive holds the pulse shapes as 720-deg crank-angle maps.
+Angles: crank angle 0 = TDC firing of cylinder 1, one map spans the 4-stroke cycle (0..4*pi rad).
+Map sample k sits at theta = k * 4*pi / n_points.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+from numba import njit
+
+FOUR_PI = 4.0 * math.pi
+MAP_FORMAT = "til-etp-maps"
+MAP_VERSION = 1
+
+
+def cylinder_phase_offsets_rad(n_cyl: int = 4, firing_order: tuple[int, ...] = (1, 3, 4, 2)) -> np.ndarray:
+    """Crank angle at which each cylinder (index = cylinder number - 1) reaches its firing TDC.
+
+    Even firing: the k-th cylinder in the firing order fires k * 720/n_cyl deg after cylinder 1.
+    """
+    if sorted(firing_order) != list(range(1, n_cyl + 1)):
+        raise ValueError(f"firing_order {firing_order} is not a permutation of 1..{n_cyl}")
+    offsets = np.empty(n_cyl)
+    for k, cyl in enumerate(firing_order):
+        offsets[cyl - 1] = FOUR_PI * k / n_cyl
+    return offsets
+
+
+def slider_crank(theta_rad, stroke_m: float, conrod_m: float):
+    """Piston travel from TDC x, dx/dtheta and d2x/dtheta2 [m, m/rad, m/rad^2]; theta = 0 at TDC."""
+    th = np.asarray(theta_rad, dtype=float)
+    r = 0.5 * stroke_m
+    lam = r / conrod_m
+    s, c = np.sin(th), np.cos(th)
+    q = 1.0 - lam**2 * s**2
+    sq = np.sqrt(q)
+    x = r * (1.0 - c) + conrod_m * (1.0 - sq)
+    dx = r * s * (1.0 + lam * c / sq)
+    d2x = r * (c + lam * (c**2 - s**2) / sq + lam**3 * s**2 * c**2 / q**1.5)
+    return x, dx, d2x
+
+
+def inertia_map(
+    bore_m: float,
+    stroke_m: float,
+    conrod_m: float,
+    m_rec_kg: float,
+    n_cyl: int = 4,
+    firing_order: tuple[int, ...] = (1, 3, 4, 2),
+    n_points: int = 720,
+) -> np.ndarray:
+    """Inertia torque map g_in(theta) [N m s^2/rad^2]: torque of the reciprocating masses = g_in * omega^2.
+
+    Per cylinder T_i = -m_rec omega^2 x'' x' (the crank supplies the power that accelerates the piston),
+    evaluated at the cylinder's own angle theta - phase_i.  bore_m does not enter the kinematics; it is
+    taken so the signature names the whole geometry.
+    """
+    if bore_m <= 0 or stroke_m <= 0 or conrod_m <= 0.5 * stroke_m or m_rec_kg < 0:
+        raise ValueError("inertia_map: need bore, stroke > 0, conrod > stroke/2, m_rec >= 0")
+    theta = np.arange(n_points) * (FOUR_PI / n_points)
+    g = np.zeros(n_points)
+    for phase in cylinder_phase_offsets_rad(n_cyl, firing_order):
+        _, dx, d2x = slider_crank(theta - phase, stroke_m, conrod_m)
+        g -= m_rec_kg * d2x * dx
+    return g
+
+
+@njit(cache=True)
+def map_value(table, theta_rad):
+    """Periodic linear interpolation of a crank-angle map spanning 4*pi; theta any real (large, negative)."""
+    n = table.shape[0]
+    pos = theta_rad * (n / FOUR_PI)
+    pos = pos - n * math.floor(pos / n)
+    if pos >= n:  # pos rounds up to n for tiny negative theta
+        pos -= n
+    i = int(pos)
+    frac = pos - i
+    j = i + 1
+    if j >= n:
+        j = 0
+    return table[i] + frac * (table[j] - table[i])
+
+
+@njit(cache=True)
+def pulse_torque(theta_rad, omega_rad_s, k_c, g_in, g_c):
+    """Zero-mean pulse torque [N m] the drive superimposes on the mean setpoint."""
+    return map_value(g_in, theta_rad) * omega_rad_s * omega_rad_s + k_c * map_value(g_c, theta_rad)
+
+
+@njit(cache=True)
+def _bracket(grid, v):
+    """Index i and weight w with v = (1-w) grid[i] + w grid[i+1], clamped to the grid ends."""
+    n = grid.shape[0]
+    if v <= grid[0]:
+        return 0, 0.0
+    if v >= grid[n - 1]:
+        return n - 2, 1.0
+    i = np.searchsorted(grid, v) - 1
+    return i, (v - grid[i]) / (grid[i + 1] - grid[i])
+
+
+@njit(cache=True)
+def kc_lookup(speed_rpm, pedal, kc_speed_rpm, kc_pedal, kc_table):
+    """Combustion modulation factor k_c [N m]: bilinear in (speed, pedal), clamped outside the grid."""
+    i, wi = _bracket(kc_speed_rpm, speed_rpm)
+    j, wj = _bracket(kc_pedal, pedal)
+    a = kc_table[i, j] + wj * (kc_table[i, j + 1] - kc_table[i, j])
+    b = kc_table[i + 1, j] + wj * (kc_table[i + 1, j + 1] - kc_table[i + 1, j])
+    return a + wi * (b - a)
+
+
+class EtpMaps(NamedTuple):
+    g_c: np.ndarray  # (n_points,) combustion pulse shape, zero mean, max |g_c| = 1 at the reference point
+    g_c_misfire: np.ndarray  # (n_cyl, n_points) row i: cylinder i+1 misfiring, same scale as g_c
+    kc_speed_rpm: np.ndarray  # (n_speed,) strictly increasing
+    kc_pedal: np.ndarray  # (n_pedal,) strictly increasing, within 0..1
+    kc_table: np.ndarray  # (n_speed, n_pedal) k_c [N m]; combustion pulse = k_c * g_c(theta)
+    provenance: dict
+
+
+def _sig6(a: np.ndarray):
+    """Nested lists rounded to 6 significant digits (keeps the file small, far below sensor accuracy)."""
+    return np.vectorize(lambda v: float(f"{v:.6g}"), otypes=[float])(np.asarray(a, dtype=float)).tolist()
+
+
+def save_etp_maps(path, maps: EtpMaps, provenance: dict) -> None:
+    _validate(
+        str(path), {k: np.asarray(v, dtype=float) for k, v in maps._asdict().items() if k != "provenance"}
+    )
+    doc = {
+        "format": MAP_FORMAT,
+        "version": MAP_VERSION,
+        "n_points": int(len(maps.g_c)),
+        "angle_convention": "sample k at theta = k*720/n_points deg, 0 = TDC firing of cylinder 1",
+        "g_c": _sig6(maps.g_c),
+        "g_c_misfire": _sig6(maps.g_c_misfire),
+        "kc_speed_rpm": _sig6(maps.kc_speed_rpm),
+        "kc_pedal": _sig6(maps.kc_pedal),
+        "kc_table": _sig6(maps.kc_table),
+        "provenance": provenance,
+    }
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(doc, separators=(",", ":")) + "\n")
+
+
+def _validate(where: str, arr: dict) -> None:
+    def fail(key, msg):
+        raise ValueError(f"{where}: key '{key}': {msg}")
+
+    for key, a in arr.items():
+        if not np.all(np.isfinite(a)):
+            fail(key, "contains non-finite values")
+    g_c = arr["g_c"]
+    if g_c.ndim != 1 or g_c.size < 8:
+        fail("g_c", f"expected a 1-D map of >= 8 points, got shape {g_c.shape}")
+    if abs(g_c.mean()) > 1e-3 * max(np.abs(g_c).max(), 1e-12):
+        fail("g_c", f"mean {g_c.mean():.3g} is not zero (the mean torque travels separately)")
+    mis = arr["g_c_misfire"]
+    if mis.ndim != 2 or mis.shape[1] != g_c.size or mis.shape[0] < 1:
+        fail("g_c_misfire", f"expected (n_cyl, {g_c.size}), got shape {mis.shape}")
+    for key in ("kc_speed_rpm", "kc_pedal"):
+        g = arr[key]
+        if g.ndim != 1 or g.size < 2 or np.any(np.diff(g) <= 0):
+            fail(key, "expected a strictly increasing 1-D grid of >= 2 points")
+    if arr["kc_pedal"][0] < 0 or arr["kc_pedal"][-1] > 1:
+        fail("kc_pedal", "pedal grid must lie within 0..1")
+    shape = (arr["kc_speed_rpm"].size, arr["kc_pedal"].size)
+    if arr["kc_table"].shape != shape:
+        fail("kc_table", f"expected shape {shape} (speed x pedal), got {arr['kc_table'].shape}")
+
+
+def load_etp_maps(path) -> EtpMaps:
+    """Read and validate an ETP map file; errors name the file and the offending key."""
+    where = str(path)
+    try:
+        doc = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"{where}: cannot read ETP map file: {e}") from e
+    if not isinstance(doc, dict) or doc.get("format") != MAP_FORMAT:
+        raise ValueError(f"{where}: key 'format': expected '{MAP_FORMAT}'")
+    if doc.get("version") != MAP_VERSION:
+        raise ValueError(f"{where}: key 'version': expected {MAP_VERSION}, got {doc.get('version')!r}")
+    arr = {}
+    for key in ("g_c", "g_c_misfire", "kc_speed_rpm", "kc_pedal", "kc_table"):
+        if key not in doc:
+            raise ValueError(f"{where}: key '{key}': missing")
+        try:
+            arr[key] = np.asarray(doc[key], dtype=float)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{where}: key '{key}': not a numeric array ({e})") from e
+    if doc.get("n_points") != arr["g_c"].size:
+        raise ValueError(f"{where}: key 'n_points': {doc.get('n_points')!r} != len(g_c) {arr['g_c'].size}")
+    _validate(where, arr)
+    prov = doc.get("provenance")
+    if not isinstance(prov, dict):
+        raise ValueError(f"{where}: key 'provenance': expected an object")
+    return EtpMaps(provenance=prov, **{k: np.ascontiguousarray(v) for k, v in arr.items()})
