@@ -1,0 +1,29 @@
+"""TiL test-cell: real-time models, simulated bench, worker."""
+
+import hashlib
+import os
+from pathlib import Path
+
+
+def _numba_cache_dir() -> str:
+    """numba's on-disk cache checks only the file of the cached function, not the files of the
+    functions it inlined, so a stale cache would silently run old physics. Key the cache folder on
+    the hash of every source file of the package instead."""
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for p in sorted(root.rglob("*.py")):
+        h.update(str(p.relative_to(root)).encode())
+        h.update(p.read_bytes())
+    base = Path(os.environ.get("TIL_CACHE_DIR", Path.home() / ".cache" / "til"))
+    return str(base / "numba" / h.hexdigest()[:16])
+
+
+if "NUMBA_CACHE_DIR" not in os.environ:
+    os.environ["NUMBA_CACHE_DIR"] = _numba_cache_dir()
+    try:  # numba imported before us: its config has already read the environment
+        import sys
+
+        if "numba" in sys.modules:
+            sys.modules["numba"].config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]
+    except AttributeError:
+        pass

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 from collections import namedtuple
 from dataclasses import dataclass
 from pathlib import Path
@@ -43,8 +44,10 @@ class ParamSpec:
     def __init__(self, component: str, params: list[Param], module: str):
         self.component = component
         self.params = {p.key: p for p in params}
-        self.tuple_type = namedtuple(f"{component.title().replace('_', '')}Params", list(self.params),
-                                     module=module)
+        name = f"{component.title().replace('_', '')}Params"
+        self.tuple_type = namedtuple(name, list(self.params), module=module)
+        # a module attribute, so pickle (and numba's on-disk cache) can find the class by name
+        setattr(sys.modules[module], name, self.tuple_type)
 
     def table(self) -> list[dict]:
         """The metadata as rows, for documentation and the API."""

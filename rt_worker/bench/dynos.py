@@ -20,6 +20,7 @@ INPUT_SPEC = ParamSpec("input_dyno", [
     Param("torque_max_nm", "N m", 10.0, 10000.0, "air-gap torque limit"),
     Param("power_max_w", "W", 1e3, 2e6, "power limit"),
     Param("torque_meter_resolution_nm", "N m", 0.0, 5.0, "quantisation of the shaft torque meter"),
+    Param("playback_substeps", "-", 1.0, 64.0, "plant sub-steps per tick (the drive's map playback)"),
 ], __name__)
 
 OUTPUT_SPEC = ParamSpec("output_dyno", [
@@ -34,7 +35,7 @@ OUTPUT_SPEC = ParamSpec("output_dyno", [
 ], __name__)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def input_airgap(p, torque_now, command, speed, h):
     """Current loop: air-gap torque after one sub-step towards `command`, within the limits."""
     lim = p.torque_max_nm
@@ -44,7 +45,7 @@ def input_airgap(p, torque_now, command, speed, h):
     return torque_now + (command - torque_now) * min(h / p.current_loop_lag_s, 1.0)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def output_torque(p, integ, w_set, w_set_rate, w, shaft_torque, h):
     """Speed PI with feed-forward; returns (motor torque, new integrator). Anti-windup: the integrator
     is held while the torque limit clips."""

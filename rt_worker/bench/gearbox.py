@@ -84,7 +84,7 @@ def inertias(p, motor_inertia, pump_inertia) -> np.ndarray:
     return j
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def clutch_torque(p, cap, s):
     """(torque, d torque/d slip) of a wet clutch at slip s with capacity cap [N m]."""
     e = np.exp(-abs(s) / p.mu_slip_speed_rad_s)
@@ -96,7 +96,7 @@ def clutch_torque(p, cap, s):
     return t, d
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def solve_step(p, q, j, rows, cap_now, q_ext, h, mat, rhs, lin, elem_torque):
     """Advance q by h with external generalised forces q_ext (explicit) and all friction elements
     implicit. mat (N_DOF x N_DOF), rhs (N_DOF) and lin (N_ELEMENTS x 3) are scratch; elem_torque

@@ -13,7 +13,18 @@ from numba import njit
 
 from rt_worker.bench import gearbox as gb
 from rt_worker.bench import torque_converter as tc
+from rt_worker.model.can_link import ECU_TX, TCU_TX
 from rt_worker.params import Param, ParamSpec
+
+RX_GEAR_REQ = ECU_TX.index("gear_request")
+RX_TORQUE = ECU_TX.index("engine_torque_actual_nm")
+TX_GEAR = TCU_TX.index("gear_actual")
+TX_TARGET = TCU_TX.index("shift_target_gear")
+TX_PHASE = TCU_TX.index("shift_phase")
+TX_TURBINE = TCU_TX.index("turbine_speed_rpm")
+TX_LOCKUP = TCU_TX.index("lockup_state")
+TX_REQ = TCU_TX.index("torque_reduction_request")
+TX_LIMIT = TCU_TX.index("torque_reduction_limit_nm")
 
 SPEC = ParamSpec("tcu", [
     Param("fill_time_s", "s", 0.0, 1.0, "on-coming clutch fill"),
@@ -51,17 +62,17 @@ N_STATE = 10
 RPM = 30.0 / 3.141592653589793
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _elem(gear):
     return gb.E_REVERSE if gear < 0 else gb.E_GEAR1 + gear - 1
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _ratio(gp, gear):
     return -gp.reverse_ratio if gear < 0 else gp.gear_ratios[gear - 1]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def step(p, gp, cp, x, cmd, cap, selector, gear_request, engine_torque_nm, w_pump, w_turbine, w_carrier,
          dt):
     """One TCU tick: fills cmd (capacity share per element, 0..1)."""
@@ -118,7 +129,7 @@ def step(p, gp, cp, x, cmd, cap, selector, gear_request, engine_torque_nm, w_pum
         x[S_LOCKUP_STATE] = 1.0
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _shift(p, gp, x, cmd, cap, t_in, w_turbine, w_carrier, dt):
     x[S_TIMER] += dt
     g_from = int(x[S_FROM])
@@ -173,3 +184,15 @@ def _shift(p, gp, x, cmd, cap, t_in, w_turbine, w_carrier, dt):
             x[S_PHASE] = 0.0
             x[S_TIMER] = 0.0
             cmd[e_on] = 1.0
+
+
+@njit(cache=True, inline="always")
+def outputs(x, w_turbine, tx):
+    """The TCU's CAN frame contents (TCU_TX order)."""
+    tx[TX_GEAR] = x[S_GEAR]
+    tx[TX_TARGET] = x[S_TO] if x[S_PHASE] > 0.0 else x[S_GEAR]
+    tx[TX_PHASE] = x[S_PHASE]
+    tx[TX_TURBINE] = w_turbine * RPM
+    tx[TX_LOCKUP] = x[S_LOCKUP_STATE]
+    tx[TX_REQ] = x[S_REQ]
+    tx[TX_LIMIT] = x[S_LIMIT]

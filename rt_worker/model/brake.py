@@ -27,7 +27,7 @@ S_PHI = 1
 N_STATE = 2
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def torque(p, x, w, cap_nm, dt):
     """Brake torque opposing wheel speed w [rad/s] at capacity cap_nm; advances the stick state."""
     if cap_nm <= 0.0:

@@ -61,7 +61,7 @@ S_CUT_NM = 8         # torque cut being applied [N m]
 N_STATE = 9
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def idle_torque(p, x, speed_rpm, idle_rpm, dt):
     """PI on the idle-speed error; the output is the least torque the engine is asked for."""
     err = idle_rpm - speed_rpm
@@ -71,7 +71,7 @@ def idle_torque(p, x, speed_rpm, idle_rpm, dt):
     return min(max(x[S_IDLE_INT] + p.idle_kp_nm_per_rpm * err, 0.0), p.idle_torque_max_nm)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def shift_schedule(p, x, gear_now, speed_kmh, pedal, selector, shifting, dt):
     """Gear request from the shift maps (selector D), held while the TCU shifts."""
     if shifting:
@@ -99,7 +99,7 @@ def shift_schedule(p, x, gear_now, speed_kmh, pedal, selector, shifting, dt):
     return x[S_GEAR_REQ]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def torque_cut(c, x, request, gear_from, gear_to, pedal, torque_mean_nm, dt):
     """Torque cut [N m] from the calibration table on the TCU's request (upshifts only)."""
     phase = x[S_CUT_PHASE]

@@ -43,7 +43,7 @@ N_STATE = 2
 RAD_S_PER_RPM = np.pi / 30.0
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def interp(x, xp, fp):
     """Linear interpolation with clamped ends; no allocation."""
     n = xp.shape[0]
@@ -63,7 +63,7 @@ def interp(x, xp, fp):
     return fp[lo] + w * (fp[hi] - fp[lo])
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def map_torque(p, speed_rad_s, pedal):
     """Steady-state torque T_map(w, pedal) [N m]; fuel cut above the redline."""
     rpm = speed_rad_s / RAD_S_PER_RPM
@@ -75,7 +75,7 @@ def map_torque(p, speed_rad_s, pedal):
     return t_mot + share * (t_full - t_mot)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def step(p, x, torque_request_nm, dt):
     """Advance the 2nd-order lag towards the requested torque (semi-implicit, stable at any dt used)."""
     wn = 2.0 * np.pi * p.lag_natural_freq_hz
@@ -85,7 +85,7 @@ def step(p, x, torque_request_nm, dt):
     return x[S_TORQUE]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def torque_setpoint(p, torque_mean_nm, speed_rad_s, shaft_torque_meas_nm, motor_inertia_kg_m2):
     """Input-dyno mean torque setpoint, paper eq. 2, with a model-based causal dw/dt estimate.
 

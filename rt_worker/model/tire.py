@@ -27,14 +27,14 @@ def validate(p, source):
         raise ParamError(f"{source}: surfaces must be ordered by rising peak mu, got {peaks}")
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def surface_mu(p, i, s):
     """Burckhardt mu of surface i at slip magnitude s (clamped to the sliding limit)."""
     s = min(abs(s), 1.0)
     return p.burckhardt_c1[i] * (1.0 - np.exp(-p.burckhardt_c2[i] * s)) - p.burckhardt_c3[i] * s
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def surface_peak(p, i):
     c1 = p.burckhardt_c1[i]
     c2 = p.burckhardt_c2[i]
@@ -45,25 +45,45 @@ def surface_peak(p, i):
     return surface_mu(p, i, s_peak)
 
 
-@njit(cache=True)
-def mu(p, slip, mu_peak):
-    """Signed friction coefficient at band slip `slip` on a road of peak friction `mu_peak`."""
+def surface_peaks(p) -> np.ndarray:
+    """Peak mu of each reference surface; computed once at load (the step only blends)."""
+    return np.array([surface_peak(p, i) for i in range(4)])
+
+
+@njit(cache=True, inline="always")
+def blend(peaks, mu_peak):
+    """(surface index lo, weight of lo + 1, scale) that give a curve of peak `mu_peak`."""
     lo = 0
-    while lo < 2 and surface_peak(p, lo + 1) < mu_peak:
+    while lo < 2 and peaks[lo + 1] < mu_peak:
         lo += 1
-    pa = surface_peak(p, lo)
-    pb = surface_peak(p, lo + 1)
+    pa = peaks[lo]
+    pb = peaks[lo + 1]
     if mu_peak <= pa:          # below ice: scale the ice curve
-        m = surface_mu(p, lo, slip) * mu_peak / pa
-    elif mu_peak >= pb:        # above dry: scale the dry curve
-        m = surface_mu(p, lo + 1, slip) * mu_peak / pb
-    else:
-        w = (mu_peak - pa) / (pb - pa)
-        m = (1.0 - w) * surface_mu(p, lo, slip) + w * surface_mu(p, lo + 1, slip)
+        return lo, 0.0, mu_peak / pa
+    if mu_peak >= pb:          # above dry: scale the dry curve
+        return lo, 1.0, mu_peak / pb
+    return lo, (mu_peak - pa) / (pb - pa), 1.0
+
+
+@njit(cache=True, inline="always")
+def mu(p, peaks, slip, mu_peak):
+    """Signed friction coefficient at band slip `slip` on a road of peak friction `mu_peak`."""
+    lo, w, scale = blend(peaks, mu_peak)
+    m = scale * ((1.0 - w) * surface_mu(p, lo, slip) + w * surface_mu(p, lo + 1, slip))
     return m if slip >= 0.0 else -m
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
+def initial_slope(p, peaks, mu_peak):
+    """d mu / d slip at zero slip (c1 c2 of the blended curve)."""
+    lo, w, scale = blend(peaks, mu_peak)
+    c = p.burckhardt_c1
+    d = p.burckhardt_c2
+    e = p.burckhardt_c3
+    return scale * ((1.0 - w) * (c[lo] * d[lo] - e[lo]) + w * (c[lo + 1] * d[lo + 1] - e[lo + 1]))
+
+
+@njit(cache=True, inline="always")
 def band_step(p, u, slip_speed, v_x, dt):
     """New band deflection; the relaxation term is implicit so it is stable at any speed."""
     u = (u + dt * slip_speed) / (1.0 + dt * abs(v_x) / p.relaxation_length_m)
@@ -71,8 +91,8 @@ def band_step(p, u, slip_speed, v_x, dt):
     return min(max(u, -lim), lim)
 
 
-@njit(cache=True)
-def deflection_for_force(p, force, f_z, mu_peak):
+@njit(cache=True, inline="always")
+def deflection_for_force(p, peaks, force, f_z, mu_peak):
     """Inverse of the force law on its rising branch: the band state that carries `force` (a reset
     from ROLL to SLIP keeps the force continuous). Bisection, no allocation."""
     if f_z <= 0.0:
@@ -85,14 +105,14 @@ def deflection_for_force(p, force, f_z, mu_peak):
     best = 0.0
     for k in range(1, 41):
         s = k / 40.0
-        m = mu(p, s, mu_peak)
+        m = mu(p, peaks, s, mu_peak)
         if m > best:
             best = m
             s_peak = s
     hi = s_peak
     for _ in range(40):
         mid = 0.5 * (lo + hi)
-        if mu(p, mid, mu_peak) < target:
+        if mu(p, peaks, mid, mu_peak) < target:
             lo = mid
         else:
             hi = mid

@@ -73,7 +73,7 @@ def inertia_map(
     return g
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def map_value(table, theta_rad):
     """Periodic linear interpolation of a crank-angle map spanning 4*pi; theta any real (large, negative)."""
     n = table.shape[0]
@@ -89,13 +89,13 @@ def map_value(table, theta_rad):
     return table[i] + frac * (table[j] - table[i])
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def pulse_torque(theta_rad, omega_rad_s, k_c, g_in, g_c):
     """Zero-mean pulse torque [N m] the drive superimposes on the mean setpoint."""
     return map_value(g_in, theta_rad) * omega_rad_s * omega_rad_s + k_c * map_value(g_c, theta_rad)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _bracket(grid, v):
     """Index i and weight w with v = (1-w) grid[i] + w grid[i+1], clamped to the grid ends."""
     n = grid.shape[0]
@@ -107,7 +107,7 @@ def _bracket(grid, v):
     return i, (v - grid[i]) / (grid[i + 1] - grid[i])
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def kc_lookup(speed_rpm, pedal, kc_speed_rpm, kc_pedal, kc_table):
     """Combustion modulation factor k_c [N m]: bilinear in (speed, pedal), clamped outside the grid."""
     i, wi = _bracket(kc_speed_rpm, speed_rpm)

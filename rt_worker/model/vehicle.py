@@ -66,12 +66,12 @@ V_ACCEL = 2          # [m/s^2]
 N_BODY_STATE = 3
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def wheel_inertia(p, i):
     return p.rear_axle_inertia_kg_m2 if i == 2 else p.front_wheel_inertia_kg_m2
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def road_load(p, v):
     """Coastdown road load [N], opposing v; smooth through v = 0."""
     return (p.coastdown_a_n * v / (abs(v) + p.rolling_eps_mps) + p.coastdown_b_n_per_mps * v
@@ -93,8 +93,8 @@ def initial_state(p, body, wheels, brakes, v0):
         brakes[i, brake.S_PHI] = 0.0
 
 
-@njit(cache=True)
-def step(p, tp, bp, body, wheels, brakes, shaft_l_nm, shaft_r_nm, brake_demand, mu_l, mu_r, mu_rear,
+@njit(cache=True, inline="always")
+def step(p, tp, peaks, bp, body, wheels, brakes, shaft_l_nm, shaft_r_nm, brake_demand, mu_l, mu_r, mu_rear,
          grade, dt):
     r = p.wheel_radius_m
     v = body[V_SPEED]
@@ -119,7 +119,7 @@ def step(p, tp, bp, body, wheels, brakes, shaft_l_nm, shaft_r_nm, brake_demand, 
             w = wheels[i, W_OMEGA]
             t_b = brake.torque(bp, brakes[i], w, cap, dt)
             wheels[i, W_U] = tire.band_step(tp, wheels[i, W_U], r * w - v, v, dt)
-            fx = wheels[i, W_FZ] * tire.mu(tp, wheels[i, W_U] / tp.relaxation_length_m, mu_pk)
+            fx = wheels[i, W_FZ] * tire.mu(tp, peaks, wheels[i, W_U] / tp.relaxation_length_m, mu_pk)
             wheels[i, W_OMEGA] = w + dt * (t_drive - fx * r - t_b) / j
             wheels[i, W_FX] = fx
             force += fx
@@ -144,11 +144,11 @@ def step(p, tp, bp, body, wheels, brakes, shaft_l_nm, shaft_r_nm, brake_demand, 
             wheels[i, W_FX] = fx
             wheels[i, W_OMEGA] = v_new / r
             # linear-region band state, so the state is near-continuous if the wheel leaves ROLL
-            slope = linear_slope(tp, mu_pk)
+            slope = tire.initial_slope(tp, peaks, mu_pk)
             wheels[i, W_U] = tp.relaxation_length_m * fx / max(fz * slope, 1.0)
             if abs(v_new) < p.roll_to_slip_speed_mps or abs(fx) > p.roll_to_slip_force_share * mu_pk * fz:
                 wheels[i, W_MODE] = SLIP
-                wheels[i, W_U] = tire.deflection_for_force(tp, fx, fz, mu_pk)
+                wheels[i, W_U] = tire.deflection_for_force(tp, peaks, fx, fz, mu_pk)
         else:
             fx = wheels[i, W_FX]
             w = wheels[i, W_OMEGA]
@@ -171,9 +171,3 @@ def step(p, tp, bp, body, wheels, brakes, shaft_l_nm, shaft_r_nm, brake_demand, 
         if wheels[i, W_MODE] == ROLL:
             wheels[i, W_OMEGA] = body[V_SPEED] / r
     return body[V_SPEED]
-
-
-@njit(cache=True)
-def linear_slope(tp, mu_pk):
-    """d mu / d slip at zero slip, by a small finite step on the blended curve."""
-    return tire.mu(tp, 1e-4, mu_pk) / 1e-4

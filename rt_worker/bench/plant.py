@@ -1,0 +1,217 @@
+"""SimulatedBench: the test bed in pure simulation (DESIGN 4). Input dyno with crank-angle map
+playback, torque converter with lock-up, clutch-to-clutch gearbox, open differential, unequal
+half-shafts, speed-controlled output dynos, TCU emulation and the sensors, behind the Bench signals.
+
+Each 250 us tick runs `substeps` plant sub-steps, as the drive plays its maps at its own high rate, so
+the pulse reaches the transmission input with its shape (200 Hz firing at 6000 rpm).
+"""
+
+from typing import NamedTuple
+
+import numpy as np
+from numba import njit
+
+from rt_worker.bench import dynos, tcu
+from rt_worker.bench import gearbox as gb
+from rt_worker.bench import interface as bi
+from rt_worker.bench import torque_converter as tc
+from rt_worker.model.torque_pulse import FOUR_PI, map_value
+
+
+class BenchParams(NamedTuple):
+    input_dyno: tuple
+    output_dyno: tuple
+    converter: tuple
+    gearbox: tuple
+    tcu: tuple
+    substeps: int
+    rows: np.ndarray          # element kinematics (gearbox.element_rows)
+    cap_max: np.ndarray       # element capacities at full pressure
+    inertia: np.ndarray       # DOF inertias
+    g_in: np.ndarray          # inertia-pulse map (per omega^2)
+    g_c: np.ndarray           # combustion map
+    g_c_misfire: np.ndarray   # one per cylinder
+
+
+class PlantState(NamedTuple):
+    x: np.ndarray             # scalar states (X_*)
+    q: np.ndarray             # driveline speeds
+    cap: np.ndarray           # element capacities now [N m]
+    cmd: np.ndarray           # TCU capacity commands 0..1
+    tcu: np.ndarray           # TCU state
+    elem_torque: np.ndarray   # element torques [N m]
+    mat: np.ndarray           # scratch
+    rhs: np.ndarray
+    lin: np.ndarray
+    q_ext: np.ndarray
+
+
+# scalar plant states
+X_PHI_L = 0            # half-shaft twist [rad]
+X_PHI_R = 1
+X_DYNO_W_L = 2         # output dyno speeds [rad/s]
+X_DYNO_W_R = 3
+X_DYNO_I_L = 4         # output dyno PI integrators [N m]
+X_DYNO_I_R = 5
+X_THETA = 6            # crank angle [rad], 0..4 pi
+X_T_AIRGAP = 7         # input dyno air-gap torque [N m]
+X_T_MEAN = 8           # mean setpoint after the setpoint lag [N m]
+X_SET_L = 9            # last tick's output speed setpoints (the drive ramps between them)
+X_SET_R = 10
+X_E_AIRGAP = 11        # energy bookkeeping [J]
+X_E_OUT = 12
+X_E_LOSS = 13
+X_E_ABS_IN = 14        # integral of |input shaft power|, the balance's scale
+X_E_IN_SHAFT = 15      # input shaft torque meter x speed
+X_HS_L = 16            # half-shaft torques [N m]
+X_HS_R = 17
+X_T_SHAFT_IN = 18      # input torque meter, instantaneous
+N_X = 19
+
+
+def make_state() -> PlantState:
+    return PlantState(np.zeros(N_X), np.zeros(gb.N_DOF), np.zeros(gb.N_ELEMENTS), np.zeros(gb.N_ELEMENTS),
+                      np.zeros(tcu.N_STATE), np.zeros(gb.N_ELEMENTS), np.zeros((gb.N_DOF, gb.N_DOF)),
+                      np.zeros(gb.N_DOF), np.zeros((gb.N_ELEMENTS, 3)), np.zeros(gb.N_DOF))
+
+
+@njit(cache=True)
+def stored_energy(bp, s):
+    """Kinetic energy of the driveline (rotor included) and half-shaft spring energy [J]."""
+    e = 0.0
+    for i in range(s.q.shape[0]):
+        e += 0.5 * bp.inertia[i] * s.q[i] * s.q[i]
+    od = bp.output_dyno
+    e += 0.5 * od.halfshaft_stiffness_left_nm_rad * s.x[X_PHI_L] ** 2
+    e += 0.5 * od.halfshaft_stiffness_right_nm_rad * s.x[X_PHI_R] ** 2
+    return e
+
+
+@njit(cache=True)
+def initial_state(bp, s, w_engine, w_wheel, gear, selector):
+    """Rest or steady rolling at the given speeds, the gear's clutch applied."""
+    s.x[:] = 0.0
+    s.q[gb.Q_IN] = w_engine
+    s.q[gb.Q_C] = w_wheel
+    s.q[gb.Q_D] = 0.0
+    gp = bp.gearbox
+    if gear >= 1:
+        s.q[gb.Q_T] = gp.gear_ratios[gear - 1] * gp.final_drive * w_wheel
+    elif gear == -1:
+        s.q[gb.Q_T] = -gp.reverse_ratio * gp.final_drive * w_wheel
+    else:
+        s.q[gb.Q_T] = w_engine
+    s.x[X_DYNO_W_L] = w_wheel
+    s.x[X_DYNO_W_R] = w_wheel
+    s.x[X_SET_L] = w_wheel
+    s.x[X_SET_R] = w_wheel
+    s.cap[:] = 0.0
+    s.tcu[:] = 0.0
+    s.tcu[tcu.S_GEAR] = gear
+    if gear != 0:
+        e = gb.E_REVERSE if gear < 0 else gb.E_GEAR1 + gear - 1
+        s.cap[e] = bp.cap_max[e]
+        s.tcu[tcu.S_GARAGE] = 1.0
+    s.tcu[tcu.S_GEAR] = gear if selector >= 1 else 0.0
+
+
+@njit(cache=True, inline="always")
+def step(bp, s, setp, tcu_rx, meas, tcu_tx, dt):
+    """One tick of the bench: setpoints and the TCU's received CAN signals (ECU_TX order) in,
+    measurements and the TCU's CAN signals (TCU_TX order) out."""
+    ip = bp.input_dyno
+    od = bp.output_dyno
+    gp = bp.gearbox
+    n_sub = bp.substeps
+    h = dt / n_sub
+    x = s.x
+    q = s.q
+    tcu.step(bp.tcu, gp, bp.converter, s.tcu, s.cmd, s.cap, setp[bi.SP_SELECTOR],
+             tcu_rx[tcu.RX_GEAR_REQ], tcu_rx[tcu.RX_TORQUE], q[gb.Q_IN], q[gb.Q_T], q[gb.Q_C], dt)
+    k_hyd = min(h / bp.tcu.hydraulic_lag_s, 1.0)
+    k_sp = min(h / ip.setpoint_lag_s, 1.0) if ip.setpoint_lag_s > 0.0 else 1.0
+    rate_l = (setp[bi.SP_OUT_SPEED_L] - x[X_SET_L]) / dt
+    rate_r = (setp[bi.SP_OUT_SPEED_R] - x[X_SET_R]) / dt
+    pulse_on = setp[bi.SP_IN_PULSE_ON] > 0.5
+    cyl = int(setp[bi.SP_IN_PULSE_MAP])
+    j_motor = ip.rotor_inertia_kg_m2
+    mean_w_in = 0.0
+    mean_t_in = 0.0
+    mean_t_l = 0.0
+    mean_t_r = 0.0
+    mean_w_l = 0.0
+    mean_w_r = 0.0
+    for k in range(n_sub):
+        frac = (k + 1.0) / n_sub
+        for e in range(s.cap.shape[0]):
+            s.cap[e] += (s.cmd[e] * bp.cap_max[e] - s.cap[e]) * k_hyd
+        # input drive: mean setpoint through its lag, plus the crank-angle maps, through the current loop
+        x[X_T_MEAN] += (setp[bi.SP_IN_TORQUE_MEAN_NM] - x[X_T_MEAN]) * k_sp
+        cmd = x[X_T_MEAN]
+        if pulse_on:
+            gc = bp.g_c if cyl <= 0 else bp.g_c_misfire[cyl - 1]
+            cmd += (map_value(bp.g_in, x[X_THETA]) * setp[bi.SP_IN_INERTIA_MOD]
+                    + map_value(gc, x[X_THETA]) * setp[bi.SP_IN_COMBUSTION_MOD_NM])
+        x[X_T_AIRGAP] = dynos.input_airgap(ip, x[X_T_AIRGAP], cmd, q[gb.Q_IN], h)
+        t_pump, t_turb = tc.torques(bp.converter, q[gb.Q_IN], q[gb.Q_T])
+        w_sl = q[gb.Q_C] + q[gb.Q_D]
+        w_sr = q[gb.Q_C] - q[gb.Q_D]
+        dw_l = w_sl - x[X_DYNO_W_L]
+        dw_r = w_sr - x[X_DYNO_W_R]
+        t_l = od.halfshaft_stiffness_left_nm_rad * x[X_PHI_L] + od.halfshaft_damping_left_nm_s_rad * dw_l
+        t_r = od.halfshaft_stiffness_right_nm_rad * x[X_PHI_R] + od.halfshaft_damping_right_nm_s_rad * dw_r
+        drag_t = gp.turbine_drag_nm_s_rad * q[gb.Q_T]
+        drag_c = gp.carrier_drag_nm_s_rad * q[gb.Q_C]
+        s.q_ext[gb.Q_IN] = x[X_T_AIRGAP] - t_pump
+        s.q_ext[gb.Q_T] = t_turb - drag_t
+        s.q_ext[gb.Q_C] = -t_l - t_r - drag_c
+        s.q_ext[gb.Q_D] = -t_l + t_r
+        w_in_old = q[gb.Q_IN]
+        fric = gb.solve_step(gp, q, bp.inertia, bp.rows, s.cap, s.q_ext, h, s.mat, s.rhs, s.lin,
+                             s.elem_torque)
+        # output dynos track the ramped setpoint, against the half-shaft torque
+        set_l = x[X_SET_L] + frac * (setp[bi.SP_OUT_SPEED_L] - x[X_SET_L])
+        set_r = x[X_SET_R] + frac * (setp[bi.SP_OUT_SPEED_R] - x[X_SET_R])
+        tm_l, x[X_DYNO_I_L] = dynos.output_torque(od, x[X_DYNO_I_L], set_l, rate_l, x[X_DYNO_W_L], t_l, h)
+        tm_r, x[X_DYNO_I_R] = dynos.output_torque(od, x[X_DYNO_I_R], set_r, rate_r, x[X_DYNO_W_R], t_r, h)
+        x[X_DYNO_W_L] += h * (t_l + tm_l) / od.rotor_inertia_kg_m2
+        x[X_DYNO_W_R] += h * (t_r + tm_r) / od.rotor_inertia_kg_m2
+        w_sl = q[gb.Q_C] + q[gb.Q_D]
+        w_sr = q[gb.Q_C] - q[gb.Q_D]
+        x[X_PHI_L] += h * (w_sl - x[X_DYNO_W_L])
+        x[X_PHI_R] += h * (w_sr - x[X_DYNO_W_R])
+        w_in = q[gb.Q_IN]
+        x[X_THETA] = (x[X_THETA] + h * w_in) % FOUR_PI
+        # torque meter between rotor and pump: what the rotor does not spend on its own acceleration
+        t_shaft = x[X_T_AIRGAP] - j_motor * (w_in - w_in_old) / h
+        x[X_T_SHAFT_IN] = t_shaft
+        # energy bookkeeping with the new speeds, as the implicit step applies the torques
+        x[X_E_AIRGAP] += h * x[X_T_AIRGAP] * w_in
+        x[X_E_IN_SHAFT] += h * t_shaft * w_in
+        x[X_E_ABS_IN] += h * abs(t_shaft * w_in)
+        x[X_E_OUT] += h * (t_l * x[X_DYNO_W_L] + t_r * x[X_DYNO_W_R])
+        x[X_E_LOSS] += h * (fric + t_pump * w_in - t_turb * q[gb.Q_T] + drag_t * q[gb.Q_T]
+                            + drag_c * q[gb.Q_C] + od.halfshaft_damping_left_nm_s_rad * dw_l
+                            * (w_sl - x[X_DYNO_W_L]) + od.halfshaft_damping_right_nm_s_rad * dw_r
+                            * (w_sr - x[X_DYNO_W_R]))
+        mean_w_in += w_in
+        mean_t_in += t_shaft
+        mean_t_l += t_l
+        mean_t_r += t_r
+        mean_w_l += x[X_DYNO_W_L]
+        mean_w_r += x[X_DYNO_W_R]
+    x[X_SET_L] = setp[bi.SP_OUT_SPEED_L]
+    x[X_SET_R] = setp[bi.SP_OUT_SPEED_R]
+    x[X_HS_L] = mean_t_l / n_sub
+    x[X_HS_R] = mean_t_r / n_sub
+    # sensors: tick means (what an anti-aliased 4 kHz front end delivers), torque meter resolution
+    res = ip.torque_meter_resolution_nm
+    t_in = mean_t_in / n_sub
+    meas[bi.M_IN_SPEED] = mean_w_in / n_sub
+    meas[bi.M_IN_TORQUE] = np.round(t_in / res) * res if res > 0.0 else t_in
+    meas[bi.M_CRANK_ANGLE] = x[X_THETA]
+    meas[bi.M_OUT_TORQUE_L] = x[X_HS_L]
+    meas[bi.M_OUT_TORQUE_R] = x[X_HS_R]
+    meas[bi.M_OUT_SPEED_L] = mean_w_l / n_sub
+    meas[bi.M_OUT_SPEED_R] = mean_w_r / n_sub
+    tcu.outputs(s.tcu, q[gb.Q_T], tcu_tx)

@@ -1,0 +1,252 @@
+"""The model side: what runs on the real-time target every 250 us (DESIGN 3). It reads the Bench
+measurements and the TCU's CAN signals, steps driver, ECU, engine and vehicle, and writes the Bench
+setpoints and the ECU's CAN signals. It never sees the plant: only the Bench signals.
+"""
+
+from typing import NamedTuple
+
+import numpy as np
+from numba import njit
+
+from rt_worker.bench import interface as bi
+from rt_worker.model import driver, ecu, engine, vehicle
+from rt_worker.model.can_link import ECU_TX, TCU_TX
+from rt_worker.model.engine import RAD_S_PER_RPM, interp
+from rt_worker.model.torque_pulse import kc_lookup
+
+# CAN signal positions (the order is the DBC contract in can_link.py)
+TX_SPEED = ECU_TX.index("engine_speed_rpm")
+TX_TORQUE = ECU_TX.index("engine_torque_actual_nm")
+TX_TORQUE_REQ = ECU_TX.index("engine_torque_requested_nm")
+TX_PEDAL = ECU_TX.index("pedal_pct")
+TX_GEAR_REQ = ECU_TX.index("gear_request")
+TX_SELECTOR = ECU_TX.index("selector")
+TX_ACK = ECU_TX.index("torque_reduction_ack")
+TX_CUT = ECU_TX.index("torque_cut_applied_nm")
+RX_GEAR = TCU_TX.index("gear_actual")
+RX_TARGET = TCU_TX.index("shift_target_gear")
+RX_PHASE = TCU_TX.index("shift_phase")
+RX_REQ = TCU_TX.index("torque_reduction_request")
+
+FIRING_BUFFER = 512
+EV_MISFIRE = 1      # value: cylinder, 0 = off
+EV_PULSE = 2        # value: 1 on, 0 off
+EV_FORCE_GEAR = 3   # value: gear to hold, 0 = shift maps again
+
+
+class ModelParams(NamedTuple):
+    engine: tuple
+    ecu: tuple
+    cut: tuple
+    tire: tuple
+    tire_peaks: np.ndarray        # peak mu of the reference surfaces (tire.surface_peaks)
+    brake: tuple
+    vehicle: tuple
+    driver: tuple
+    kc_speed_rpm: np.ndarray
+    kc_pedal: np.ndarray
+    kc_table: np.ndarray
+    motor_inertia_kg_m2: float    # the input dyno's J_motor, for inertia compensation (eq. 2)
+
+
+class Program(NamedTuple):
+    """A scenario compiled to arrays (scenario.py builds it)."""
+    closed_loop: bool             # True: the driver follows cyc_t/cyc_v; False: open-loop profiles
+    hold_output: bool             # True: output dynos follow wheel_t/wheel_v, no vehicle model
+    cyc_t: np.ndarray
+    cyc_v: np.ndarray
+    pedal_t: np.ndarray
+    pedal_v: np.ndarray
+    brake_t: np.ndarray
+    brake_v: np.ndarray
+    selector_t: np.ndarray
+    selector_v: np.ndarray
+    wheel_t: np.ndarray
+    wheel_v: np.ndarray
+    schedule_by_distance: bool
+    mu_l_x: np.ndarray
+    mu_l_y: np.ndarray
+    mu_r_x: np.ndarray
+    mu_r_y: np.ndarray
+    grade_x: np.ndarray
+    grade_y: np.ndarray
+    ev_t: np.ndarray
+    ev_kind: np.ndarray
+    ev_value: np.ndarray
+
+
+class ModelState(NamedTuple):
+    engine: np.ndarray
+    ecu: np.ndarray
+    driver: np.ndarray
+    body: np.ndarray
+    wheels: np.ndarray
+    brakes: np.ndarray
+    firing: np.ndarray        # shaft-torque history for the firing-synchronous mean
+    misc: np.ndarray          # M_* below
+    out: np.ndarray           # this tick's values for the recorder (O_*)
+
+
+M_FIRE_IDX = 0
+M_FIRE_SUM = 1
+M_EV_NEXT = 2
+M_MISFIRE = 3
+M_PULSE_ON = 4
+M_FORCED_GEAR = 5
+M_SHAFT_MEAN = 6
+N_MISC = 7
+
+O_PEDAL, O_BRAKE, O_SELECTOR, O_MU_L, O_MU_R, O_GRADE, O_TMEAN, O_CUT, O_TSET, O_GEAR_REQ, O_VREF = range(11)
+N_OUT = 11
+
+
+def make_state() -> ModelState:
+    return ModelState(np.zeros(engine.N_STATE), np.zeros(ecu.N_STATE), np.zeros(driver.N_STATE),
+                      np.zeros(vehicle.N_BODY_STATE), np.zeros((vehicle.N_WHEELS, vehicle.N_WHEEL_STATE)),
+                      np.zeros((vehicle.N_WHEELS, 2)), np.zeros(FIRING_BUFFER), np.zeros(N_MISC),
+                      np.zeros(N_OUT))
+
+
+@njit(cache=True, inline="always")
+def schedule_value(xs, ys, at, default):
+    if xs.shape[0] == 0:
+        return default
+    return interp(at, xs, ys)
+
+
+@njit(cache=True, inline="always")
+def step_value(xs, ys, at, default):
+    """Piecewise-constant profile (selector): the last value at or before `at`."""
+    v = default
+    for i in range(xs.shape[0]):
+        if xs[i] <= at:
+            v = ys[i]
+        else:
+            break
+    return v
+
+
+@njit(cache=True, inline="always")
+def firing_mean(ms, value, w, dt):
+    """Mean of the shaft torque over the last firing interval (180 deg for an inline-4): it removes the
+    pulse's orders from the inertia compensation without the lag of a low-pass filter."""
+    m = ms.misc
+    buf = ms.firing                      # cumulative sums, so any window length costs the same
+    idx = int(m[M_FIRE_IDX])
+    m[M_FIRE_SUM] += value
+    buf[idx % FIRING_BUFFER] = m[M_FIRE_SUM]
+    m[M_FIRE_IDX] = idx + 1
+    n = int(min(max(np.pi / max(abs(w), 1.0) / dt, 1.0), FIRING_BUFFER - 1))
+    if idx < n:
+        return m[M_FIRE_SUM] / (idx + 1)
+    return (m[M_FIRE_SUM] - buf[(idx - n) % FIRING_BUFFER]) / n
+
+
+@njit(cache=True)
+def initial_state(mp, ms, prog, v0, w_engine, gear):
+    ms.engine[:] = 0.0
+    ms.ecu[:] = 0.0
+    ms.ecu[ecu.S_IDLE_INT] = mp.ecu.idle_torque_min_nm
+    ms.ecu[ecu.S_GEAR_REQ] = gear
+    ms.driver[:] = 0.0
+    ms.firing[:] = 0.0
+    ms.misc[:] = 0.0
+    ms.misc[M_PULSE_ON] = 1.0
+    vehicle.initial_state(mp.vehicle, ms.body, ms.wheels, ms.brakes, v0)
+
+
+@njit(cache=True, inline="always")
+def step(mp, ms, prog, t, meas, rx, setp, tx, dt):
+    ep = mp.engine
+    vp = mp.vehicle
+    out = ms.out
+    misc = ms.misc
+    w_e = meas[bi.M_IN_SPEED]
+    rpm = w_e / RAD_S_PER_RPM
+    v = ms.body[vehicle.V_SPEED]
+    # scenario events and schedules
+    while misc[M_EV_NEXT] < prog.ev_t.shape[0] and prog.ev_t[int(misc[M_EV_NEXT])] <= t:
+        k = int(misc[M_EV_NEXT])
+        if prog.ev_kind[k] == EV_MISFIRE:
+            misc[M_MISFIRE] = prog.ev_value[k]
+        elif prog.ev_kind[k] == EV_PULSE:
+            misc[M_PULSE_ON] = prog.ev_value[k]
+        elif prog.ev_kind[k] == EV_FORCE_GEAR:
+            misc[M_FORCED_GEAR] = prog.ev_value[k]
+        misc[M_EV_NEXT] += 1.0
+    at = ms.body[vehicle.V_DIST] if prog.schedule_by_distance else t
+    mu_l = schedule_value(prog.mu_l_x, prog.mu_l_y, at, 1.0)
+    mu_r = schedule_value(prog.mu_r_x, prog.mu_r_y, at, 1.0)
+    grade = schedule_value(prog.grade_x, prog.grade_y, at, 0.0) / 100.0
+    selector = step_value(prog.selector_t, prog.selector_v, t, 3.0)
+    # driver
+    if prog.closed_loop:
+        pedal, brk = driver.control(mp.driver, ep, vp, mp.brake, ms.driver, t, v, grade, w_e,
+                                    prog.cyc_t, prog.cyc_v, dt)
+        out[O_VREF] = driver.schedule_speed(t, prog.cyc_t, prog.cyc_v)
+    else:
+        pedal = schedule_value(prog.pedal_t, prog.pedal_v, t, 0.0)
+        brk = schedule_value(prog.brake_t, prog.brake_v, t, 0.0)
+        out[O_VREF] = np.nan
+    # ECU: gear request, idle control, torque management
+    shifting = rx[RX_PHASE] > 0.5
+    gear_req = ecu.shift_schedule(mp.ecu, ms.ecu, rx[RX_GEAR], abs(v) * 3.6, pedal, selector, shifting, dt)
+    if misc[M_FORCED_GEAR] > 0.5 and selector == 3.0:
+        gear_req = misc[M_FORCED_GEAR]
+        ms.ecu[ecu.S_GEAR_REQ] = gear_req
+    t_idle = ecu.idle_torque(mp.ecu, ms.ecu, rpm, ep.idle_speed_rpm, dt)
+    t_req = max(engine.map_torque(ep, w_e, pedal), engine.map_torque(ep, w_e, 0.0) + t_idle)
+    if rpm > ep.redline_rpm:
+        t_req = engine.map_torque(ep, w_e, 0.0)
+    t_mean = engine.step(ep, ms.engine, t_req, dt)
+    cut = ecu.torque_cut(mp.cut, ms.ecu, rx[RX_REQ], rx[RX_GEAR], rx[RX_TARGET], pedal, t_mean, dt)
+    t_eff = t_mean - cut
+    misfire = misc[M_MISFIRE]
+    if misfire > 0.5 and t_eff > 0.0:
+        t_eff *= 1.0 - 1.0 / ep.cylinders   # one cylinder's combustion missing
+    shaft_mean = firing_mean(ms, meas[bi.M_IN_TORQUE], w_e, dt)
+    t_set = engine.torque_setpoint(ep, t_eff, w_e, shaft_mean, mp.motor_inertia_kg_m2)
+    # combustion modulation at the load the engine now makes
+    t_zero = engine.map_torque(ep, w_e, 0.0)
+    t_full = engine.map_torque(ep, w_e, 1.0)
+    load = min(max((t_eff - t_zero) / max(t_full - t_zero, 1.0), 0.0), 1.0)
+    kc = kc_lookup(rpm, load ** (1.0 / ep.pedal_progression), mp.kc_speed_rpm, mp.kc_pedal, mp.kc_table)
+    setp[bi.SP_IN_TORQUE_MEAN_NM] = t_set
+    setp[bi.SP_IN_INERTIA_MOD] = w_e * w_e
+    setp[bi.SP_IN_COMBUSTION_MOD_NM] = kc if w_e > 10.0 else 0.0
+    setp[bi.SP_IN_PULSE_MAP] = misfire
+    setp[bi.SP_IN_PULSE_ON] = misc[M_PULSE_ON]
+    setp[bi.SP_SELECTOR] = selector
+    # vehicle: wheel speeds become the output dyno setpoints
+    if prog.hold_output:
+        w_set = schedule_value(prog.wheel_t, prog.wheel_v, t, 0.0)
+        setp[bi.SP_OUT_SPEED_L] = w_set
+        setp[bi.SP_OUT_SPEED_R] = w_set
+        ms.body[vehicle.V_SPEED] = w_set * vp.wheel_radius_m
+        ms.body[vehicle.V_DIST] += dt * ms.body[vehicle.V_SPEED]
+        for i in range(vehicle.N_WHEELS):
+            ms.wheels[i, vehicle.W_OMEGA] = w_set
+    else:
+        vehicle.step(vp, mp.tire, mp.tire_peaks, mp.brake, ms.body, ms.wheels, ms.brakes, meas[bi.M_OUT_TORQUE_L],
+                     meas[bi.M_OUT_TORQUE_R], brk, mu_l, mu_r, 0.5 * (mu_l + mu_r), grade, dt)
+        setp[bi.SP_OUT_SPEED_L] = ms.wheels[0, vehicle.W_OMEGA]
+        setp[bi.SP_OUT_SPEED_R] = ms.wheels[1, vehicle.W_OMEGA]
+    # ECU CAN frame contents
+    tx[TX_SPEED] = rpm
+    tx[TX_TORQUE] = t_eff
+    tx[TX_TORQUE_REQ] = t_req
+    tx[TX_PEDAL] = 100.0 * pedal
+    tx[TX_GEAR_REQ] = gear_req
+    tx[TX_SELECTOR] = selector
+    tx[TX_ACK] = 1.0 if cut > 0.0 else 0.0
+    tx[TX_CUT] = cut
+    out[O_PEDAL] = pedal
+    out[O_BRAKE] = brk
+    out[O_SELECTOR] = selector
+    out[O_MU_L] = mu_l
+    out[O_MU_R] = mu_r
+    out[O_GRADE] = grade * 100.0
+    out[O_TMEAN] = t_mean
+    out[O_CUT] = cut
+    out[O_TSET] = t_set
+    out[O_GEAR_REQ] = gear_req

@@ -1,0 +1,203 @@
+"""Scenarios (DESIGN 5): a parameter set plus a test program, pydantic-validated, compiled to the arrays
+the model side runs on. The standard library lives in maps/scenarios/<name>.yaml.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from rt_worker.cycles import CycleError, DriveCycle, load_cycle
+from rt_worker.model import side
+from rt_worker.params import MAPS_DIR
+
+SCENARIO_DIR = MAPS_DIR / "scenarios"
+SELECTOR = {"P": 0.0, "R": 1.0, "N": 2.0, "D": 3.0}
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot run; the message says where and why."""
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+Points = list[tuple[float, float]]
+
+
+def _check_points(v: Points, what: str) -> Points:
+    if len(v) == 0:
+        return v
+    xs = [p[0] for p in v]
+    if any(b <= a for a, b in zip(xs, xs[1:], strict=False)):
+        raise ValueError(f"{what}: the x values must be strictly increasing")
+    return v
+
+
+class Profile(Strict):
+    """Open-loop test program: pedal and brake 0..1 over time, selector steps."""
+    pedal: Points = Field(default_factory=list, description="[[t_s, pedal 0..1], ...]")
+    brake: Points = Field(default_factory=list, description="[[t_s, brake 0..1], ...]")
+    selector: list[tuple[float, Literal["P", "R", "N", "D"]]] = Field(default_factory=lambda: [(0.0, "D")])
+
+    @field_validator("pedal", "brake")
+    @classmethod
+    def _range(cls, v: Points, info):
+        _check_points(v, info.field_name)
+        if any(not 0.0 <= p[1] <= 1.0 for p in v):
+            raise ValueError(f"{info.field_name}: values must lie in 0..1")
+        return v
+
+
+class Schedules(Strict):
+    basis: Literal["time", "distance"] = "time"
+    mu_left: Points = Field(default_factory=list, description="[[t_s or x_m, peak mu], ...]")
+    mu_right: Points = Field(default_factory=list)
+    grade_pct: Points = Field(default_factory=list, description="[[t_s or x_m, grade %], ...]")
+
+    @field_validator("mu_left", "mu_right", "grade_pct")
+    @classmethod
+    def _ok(cls, v: Points, info):
+        _check_points(v, info.field_name)
+        if info.field_name != "grade_pct" and any(not 0.01 <= p[1] <= 1.5 for p in v):
+            raise ValueError(f"{info.field_name}: peak mu must lie in 0.01..1.5")
+        if info.field_name == "grade_pct" and any(abs(p[1]) > 40.0 for p in v):
+            raise ValueError("grade_pct: grade must lie within +-40 %")
+        return v
+
+
+class Event(Strict):
+    t_s: float = Field(ge=0.0)
+    misfire: int | None = Field(default=None, ge=0, le=4, description="cylinder 1..4, 0 = off")
+    torque_pulse: bool | None = None
+    force_gear: int | None = Field(default=None, ge=0, le=6, description="hold this gear, 0 = automatic")
+
+    @model_validator(mode="after")
+    def _one(self):
+        given = [k for k in ("misfire", "torque_pulse", "force_gear") if getattr(self, k) is not None]
+        if len(given) != 1:
+            raise ValueError("an event sets exactly one of misfire, torque_pulse, force_gear")
+        return self
+
+
+class Initial(Strict):
+    speed_kmh: float = Field(default=0.0, ge=-60.0, le=250.0)
+    gear: int = Field(default=0, ge=-1, le=6, description="engaged gear at t = 0 (0: N/P)")
+
+
+class Recording(Strict):
+    rate_hz: float = Field(default=100.0, gt=0.0, le=4000.0)
+
+
+class Scenario(Strict):
+    name: str
+    description: str = ""
+    parameter_set: str = "reference"
+    overrides: dict[str, float | list] = Field(default_factory=dict)
+    cycle: str | None = Field(default=None, description="drive cycle the driver follows (name or CSV)")
+    profile: Profile | None = None
+    output_hold: Points | None = Field(default=None, description="output dynos follow [[t_s, w_rad_s]]")
+    schedules: Schedules = Field(default_factory=Schedules)
+    events: list[Event] = Field(default_factory=list)
+    duration_s: float | None = Field(default=None, gt=0.0, le=36000.0)
+    initial: Initial = Field(default_factory=Initial)
+    recording: Recording = Field(default_factory=Recording)
+
+    @model_validator(mode="after")
+    def _program(self):
+        if (self.cycle is None) == (self.profile is None):
+            raise ValueError("give exactly one test program: 'cycle' (driver follows it) or 'profile'")
+        if self.duration_s is None and self.cycle is None:
+            raise ValueError("duration_s is required for a profile program")
+        if self.output_hold is not None:
+            _check_points(self.output_hold, "output_hold")
+        return self
+
+
+def library() -> list[str]:
+    return sorted(p.stem for p in SCENARIO_DIR.glob("*.yaml"))
+
+
+def _errors(e: ValidationError) -> str:
+    parts = []
+    for err in e.errors():
+        loc = ".".join(str(x) for x in err["loc"]) or "scenario"
+        parts.append(f"{loc}: {err['msg']}")
+    return "; ".join(parts)
+
+
+def parse(data: dict, source: str = "scenario") -> Scenario:
+    try:
+        return Scenario.model_validate(data)
+    except ValidationError as e:
+        raise ScenarioError(f"{source}: {_errors(e)}") from None
+
+
+def load(name_or_path: str) -> Scenario:
+    path = Path(name_or_path)
+    if not path.suffix and (SCENARIO_DIR / f"{name_or_path}.yaml").exists():
+        path = SCENARIO_DIR / f"{name_or_path}.yaml"
+    if not path.is_file():
+        raise ScenarioError(f"scenario '{name_or_path}' not found (library: {', '.join(library())})")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as e:
+        raise ScenarioError(f"{path}: not valid YAML ({e})") from None
+    if not isinstance(data, dict):
+        raise ScenarioError(f"{path}: a scenario is a mapping of keys")
+    return parse(data, str(path))
+
+
+def _xy(points, scale=1.0):
+    if not points:
+        return np.zeros(0), np.zeros(0)
+    a = np.asarray(points, dtype=np.float64)
+    return np.ascontiguousarray(a[:, 0]), np.ascontiguousarray(a[:, 1] * scale)
+
+
+def resolve_cycle(sc: Scenario) -> DriveCycle | None:
+    if sc.cycle is None:
+        return None
+    try:
+        return load_cycle(sc.cycle)
+    except (CycleError, OSError) as e:
+        raise ScenarioError(f"cycle: {e}") from None
+
+
+def duration(sc: Scenario, cycle: DriveCycle | None) -> float:
+    return sc.duration_s if sc.duration_s is not None else cycle.duration_s
+
+
+def compile_program(sc: Scenario, cycle: DriveCycle | None) -> side.Program:
+    cyc_t, cyc_v = (cycle.time_s.copy(), cycle.speed_mps.copy()) if cycle else (np.zeros(0), np.zeros(0))
+    prof = sc.profile or Profile()
+    pedal_t, pedal_v = _xy(prof.pedal)
+    brake_t, brake_v = _xy(prof.brake)
+    sel = [(t, SELECTOR[s]) for t, s in prof.selector]
+    selector_t, selector_v = _xy(sel)
+    wheel_t, wheel_v = _xy(sc.output_hold or [])
+    mu_l = _xy(sc.schedules.mu_left)
+    mu_r = _xy(sc.schedules.mu_right)
+    grade = _xy(sc.schedules.grade_pct)
+    evs = sorted(sc.events, key=lambda e: e.t_s)
+    kinds, vals = [], []
+    for e in evs:
+        if e.misfire is not None:
+            kinds.append(side.EV_MISFIRE)
+            vals.append(float(e.misfire))
+        elif e.torque_pulse is not None:
+            kinds.append(side.EV_PULSE)
+            vals.append(1.0 if e.torque_pulse else 0.0)
+        else:
+            kinds.append(side.EV_FORCE_GEAR)
+            vals.append(float(e.force_gear))
+    return side.Program(
+        cycle is not None, sc.output_hold is not None, cyc_t, cyc_v, pedal_t, pedal_v, brake_t, brake_v,
+        selector_t, selector_v, wheel_t, wheel_v, sc.schedules.basis == "distance", mu_l[0], mu_l[1],
+        mu_r[0], mu_r[1], grade[0], grade[1], np.array([e.t_s for e in evs], dtype=np.float64),
+        np.array(kinds, dtype=np.int64), np.array(vals, dtype=np.float64))

@@ -1,0 +1,282 @@
+"""The headless run (`til sim`): scenario -> model side + CAN link + SimulatedBench, ticked at 250 us.
+
+`run_ticks` is the one loop body for every clock: batch runs call it for many ticks at once, the
+real-time worker calls it for one tick per period. It allocates nothing, and the trace row and the
+summary accumulators are filled inside it at the full tick rate (so nothing is aliased away by the
+recording rate).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+from numba import njit
+
+from rt_worker.analysis.cycle_validity import check_trace
+from rt_worker.bench import gearbox as gb
+from rt_worker.bench import interface as bi
+from rt_worker.bench import plant, tcu
+from rt_worker.model import can_link, side, vehicle
+from rt_worker.model.can_link import ECU_TX, TCU_TX
+from rt_worker.params import MAPS_DIR
+from rt_worker.paramset import ParameterSet
+from rt_worker.paramset import load as load_params
+from rt_worker.scenario import Scenario, compile_program, duration, resolve_cycle
+from rt_worker.signals import CH, N_CHANNELS, as_records
+
+DT = 250e-6
+DBC = MAPS_DIR / "can" / "til.dbc"
+
+# summary accumulators
+A_MAX_SLIP_L, A_MAX_SLIP_R, A_UP, A_DOWN, A_GEARS_SEEN, A_LAST_GEAR = 0, 1, 2, 3, 4, 5
+A_STOP_TIME, A_IDLE_MIN_RPM, A_IDLE_MAX_RPM, A_NONFINITE, A_MAX_ACCEL, A_STOPS, A_IN_STOP = 6, 7, 8, 9, 10, 11, 12
+N_ACC = 13
+STOP_SETTLE_S = 2.0   # a stop counts for the idle check once the car has stood this long
+
+
+class Buffers(NamedTuple):
+    setp: np.ndarray
+    meas: np.ndarray
+    ecu_tx: np.ndarray
+    tcu_rx: np.ndarray
+    tcu_tx: np.ndarray
+    ecu_rx: np.ndarray
+    acc: np.ndarray
+
+
+def make_buffers() -> Buffers:
+    acc = np.zeros(N_ACC)
+    acc[A_IDLE_MIN_RPM] = np.inf
+    acc[A_IDLE_MAX_RPM] = -np.inf
+    return Buffers(np.zeros(bi.N_SETPOINTS), np.zeros(bi.N_MEASUREMENTS), np.zeros(len(ECU_TX)),
+                   np.zeros(len(ECU_TX)), np.zeros(len(TCU_TX)), np.zeros(len(TCU_TX)), acc)
+
+
+@njit(cache=True, inline="always")
+def record(row, t, mp, ms, bp, ps, b):
+    o = ms.out
+    w = ms.wheels
+    v = ms.body[vehicle.V_SPEED]
+    row[CH.time_s] = t
+    row[CH.vehicle_speed_kmh] = v * 3.6
+    row[CH.schedule_speed_kmh] = o[side.O_VREF] * 3.6
+    row[CH.distance_m] = ms.body[vehicle.V_DIST]
+    row[CH.acceleration_mps2] = ms.body[vehicle.V_ACCEL]
+    row[CH.grade_pct] = o[side.O_GRADE]
+    row[CH.mu_left] = o[side.O_MU_L]
+    row[CH.mu_right] = o[side.O_MU_R]
+    row[CH.pedal] = o[side.O_PEDAL]
+    row[CH.brake] = o[side.O_BRAKE]
+    row[CH.selector] = o[side.O_SELECTOR]
+    row[CH.engine_speed_rpm] = b.meas[bi.M_IN_SPEED] * 30.0 / np.pi
+    row[CH.engine_torque_mean_nm] = o[side.O_TMEAN]
+    row[CH.torque_cut_nm] = o[side.O_CUT]
+    row[CH.input_torque_setpoint_nm] = o[side.O_TSET]
+    row[CH.input_torque_airgap_nm] = ps.x[plant.X_T_AIRGAP]
+    row[CH.input_shaft_torque_nm] = b.meas[bi.M_IN_TORQUE]
+    row[CH.crank_angle_rad] = ps.x[plant.X_THETA]
+    row[CH.turbine_speed_rpm] = ps.q[gb.Q_T] * 30.0 / np.pi
+    row[CH.gear] = ps.tcu[tcu.S_GEAR]
+    row[CH.gear_request] = o[side.O_GEAR_REQ]
+    row[CH.shift_phase] = ps.tcu[tcu.S_PHASE]
+    row[CH.lockup_state] = ps.tcu[tcu.S_LOCKUP_STATE]
+    row[CH.torque_reduction_request] = ps.tcu[tcu.S_REQ]
+    cap = 0.0
+    for e in range(gb.E_REVERSE, gb.N_ELEMENTS):
+        cap += ps.cap[e]
+    row[CH.oncoming_capacity_nm] = cap
+    row[CH.output_speed_rad_s] = ps.q[gb.Q_C]
+    row[CH.halfshaft_torque_left_nm] = b.meas[bi.M_OUT_TORQUE_L]
+    row[CH.halfshaft_torque_right_nm] = b.meas[bi.M_OUT_TORQUE_R]
+    row[CH.output_dyno_speed_left_rad_s] = b.meas[bi.M_OUT_SPEED_L]
+    row[CH.output_dyno_speed_right_rad_s] = b.meas[bi.M_OUT_SPEED_R]
+    row[CH.wheel_speed_left_rad_s] = w[0, vehicle.W_OMEGA]
+    row[CH.wheel_speed_right_rad_s] = w[1, vehicle.W_OMEGA]
+    row[CH.wheel_slip_left] = w[0, vehicle.W_SLIP]
+    row[CH.wheel_slip_right] = w[1, vehicle.W_SLIP]
+    row[CH.tire_force_left_n] = w[0, vehicle.W_FX]
+    row[CH.tire_force_right_n] = w[1, vehicle.W_FX]
+    row[CH.tire_mode_left] = w[0, vehicle.W_MODE]
+    row[CH.tire_mode_right] = w[1, vehicle.W_MODE]
+    row[CH.brake_torque_left_nm] = w[0, vehicle.W_TBRAKE]
+    row[CH.misfire_cylinder] = ms.misc[side.M_MISFIRE]
+
+
+@njit(cache=True, inline="always")
+def accumulate(acc, row, dt):
+    acc[A_MAX_SLIP_L] = max(acc[A_MAX_SLIP_L], abs(row[CH.wheel_slip_left]))
+    acc[A_MAX_SLIP_R] = max(acc[A_MAX_SLIP_R], abs(row[CH.wheel_slip_right]))
+    acc[A_MAX_ACCEL] = max(acc[A_MAX_ACCEL], abs(row[CH.acceleration_mps2]))
+    g = row[CH.gear]
+    if g != acc[A_LAST_GEAR]:
+        if g > acc[A_LAST_GEAR] and acc[A_LAST_GEAR] >= 1.0:
+            acc[A_UP] += 1.0
+        elif g < acc[A_LAST_GEAR] and g >= 1.0:
+            acc[A_DOWN] += 1.0
+        acc[A_LAST_GEAR] = g
+    if g >= 1.0:
+        bit = 2.0 ** (g - 1.0)
+        if (acc[A_GEARS_SEEN] // bit) % 2.0 == 0.0:
+            acc[A_GEARS_SEEN] += bit
+    # idle check at stops: car at rest on a zero schedule
+    stopped = row[CH.schedule_speed_kmh] == 0.0 and abs(row[CH.vehicle_speed_kmh]) < 0.5
+    if stopped:
+        acc[A_STOP_TIME] += dt
+        if acc[A_STOP_TIME] > STOP_SETTLE_S:
+            if acc[A_IN_STOP] == 0.0:
+                acc[A_STOPS] += 1.0
+                acc[A_IN_STOP] = 1.0
+            acc[A_IDLE_MIN_RPM] = min(acc[A_IDLE_MIN_RPM], row[CH.engine_speed_rpm])
+            acc[A_IDLE_MAX_RPM] = max(acc[A_IDLE_MAX_RPM], row[CH.engine_speed_rpm])
+    else:
+        acc[A_STOP_TIME] = 0.0
+        acc[A_IN_STOP] = 0.0
+    for c in range(row.shape[0]):
+        if c != CH.schedule_speed_kmh and not math.isfinite(row[c]):
+            acc[A_NONFINITE] = 1.0
+
+
+@njit(cache=True)
+def run_ticks(mp, ms, prog, bp, ps, can_e, can_t, b, tick0, n, decim, trace, row0, row):
+    """Advance n ticks from tick0; every `decim`-th tick goes into trace[row0 + k]. Returns rows written."""
+    rows = 0
+    for i in range(n):
+        tick = tick0 + i
+        t = tick * DT
+        side.step(mp, ms, prog, t, b.meas, b.ecu_rx, b.setp, b.ecu_tx, DT)
+        can_link.can_link_step_spec(tick, b.ecu_tx, b.tcu_rx, can_e)
+        plant.step(bp, ps, b.setp, b.tcu_rx, b.meas, b.tcu_tx, DT)
+        can_link.can_link_step_spec(tick, b.tcu_tx, b.ecu_rx, can_t)
+        record(row, t + DT, mp, ms, bp, ps, b)
+        accumulate(b.acc, row, DT)
+        if tick % decim == 0 and row0 + rows < trace.shape[0]:
+            for c in range(row.shape[0]):
+                trace[row0 + rows, c] = row[c]
+            rows += 1
+    return rows
+
+
+@dataclass
+class SimResult:
+    scenario: str
+    trace: np.ndarray        # structured, fields from the signal schema
+    summary: dict
+    cycle: object | None
+
+
+class Simulation:
+    """One scenario, set up and ready to tick (batch here; the RT worker drives run_ticks itself)."""
+
+    def __init__(self, sc: Scenario, cycle_override: str | None = None, duration_s: float | None = None,
+                 record_rate_hz: float | None = None, params: ParameterSet | None = None):
+        if cycle_override is not None:
+            sc = sc.model_copy(update={"cycle": cycle_override, "profile": None})
+        self.scenario = sc
+        self.cycle = resolve_cycle(sc)
+        self.params = params or load_params(sc.parameter_set, sc.overrides)
+        self.duration_s = duration_s if duration_s is not None else duration(sc, self.cycle)
+        self.prog = compile_program(sc, self.cycle)
+        self.n_ticks = int(round(self.duration_s / DT))
+        rate = record_rate_hz or sc.recording.rate_hz
+        self.decim = max(1, int(round(1.0 / (rate * DT))))
+        self.can_e, self.can_t = can_link.load_can_link(DBC, dt_s=DT)
+        self.ms = side.make_state()
+        self.ps = plant.make_state()
+        self.buf = make_buffers()
+        self.row = np.zeros(N_CHANNELS)
+        self.trace = np.zeros((self.n_ticks // self.decim + 1, N_CHANNELS))
+        self.rows = 0
+        self.tick = 0
+        self._initial_state()
+
+    def _initial_state(self):
+        mp, bp = self.params.model, self.params.bench
+        init = self.scenario.initial
+        v0 = init.speed_kmh / 3.6
+        w_wheel = v0 / mp.vehicle.wheel_radius_m
+        gear = init.gear
+        gp = bp.gearbox
+        idle = mp.engine.idle_speed_rpm * np.pi / 30.0
+        if gear >= 1:
+            w_eng = max(gp.gear_ratios[gear - 1] * gp.final_drive * w_wheel, idle)
+        elif gear == -1:
+            w_eng = max(-gp.reverse_ratio * gp.final_drive * w_wheel, idle)
+        else:
+            w_eng = idle
+        sel = 3.0 if gear >= 1 else (1.0 if gear == -1 else 2.0)
+        if self.prog.selector_t.shape[0]:
+            sel = float(self.prog.selector_v[0])
+        side.initial_state(mp, self.ms, self.prog, v0, w_eng, float(gear))
+        plant.initial_state(bp, self.ps, w_eng, w_wheel, gear, sel)
+        self.buf.meas[bi.M_IN_SPEED] = w_eng
+        self.buf.meas[bi.M_OUT_SPEED_L] = w_wheel
+        self.buf.meas[bi.M_OUT_SPEED_R] = w_wheel
+        self.buf.ecu_rx[side.RX_GEAR] = gear
+        self.buf.ecu_rx[side.RX_TARGET] = gear
+        self.buf.acc[A_LAST_GEAR] = gear
+        self.e0 = plant.stored_energy(bp, self.ps)
+
+    def advance(self, n: int) -> None:
+        n = min(n, self.n_ticks - self.tick)
+        self.rows += run_ticks(self.params.model, self.ms, self.prog, self.params.bench, self.ps, self.can_e,
+                               self.can_t, self.buf, self.tick, n, self.decim, self.trace, self.rows, self.row)
+        self.tick += n
+
+    def run(self, progress=None, chunk_s: float = 20.0) -> SimResult:
+        t0 = time.perf_counter()
+        chunk = int(chunk_s / DT)
+        while self.tick < self.n_ticks:
+            self.advance(chunk)
+            if progress:
+                progress(self.tick * DT, self.duration_s)
+        wall = time.perf_counter() - t0
+        return SimResult(self.scenario.name, as_records(self.trace[: self.rows]), self.summary(wall),
+                         self.cycle)
+
+    def summary(self, wall_s: float) -> dict:
+        acc = self.buf.acc
+        x = self.ps.x
+        e_stored = plant.stored_energy(self.params.bench, self.ps) - self.e0
+        imbalance = x[plant.X_E_AIRGAP] - x[plant.X_E_OUT] - x[plant.X_E_LOSS] - e_stored
+        tr = as_records(self.trace[: self.rows])
+        cyc = None
+        if self.cycle is not None:
+            cyc = check_trace(self.cycle.time_s, self.cycle.speed_mps, tr["time_s"], tr["vehicle_speed_kmh"] / 3.6)
+            cyc = {"name": self.cycle.name, **cyc.to_dict()}
+        gears_seen = [g for g in range(1, 7) if (int(acc[A_GEARS_SEEN]) >> (g - 1)) & 1]
+        sim_t = self.tick * DT
+        return {
+            "scenario": self.scenario.name,
+            "parameter_set": self.params.name,
+            "parameter_set_sha256": self.params.sha256,
+            "sim_time_s": sim_t,
+            "wall_time_s": wall_s,
+            "real_time_factor": sim_t / wall_s if wall_s > 0 else None,
+            "steps": self.tick,
+            "distance_km": float(self.ms.body[vehicle.V_DIST] / 1000.0),
+            "shifts": int(acc[A_UP] + acc[A_DOWN]),
+            "upshifts": int(acc[A_UP]),
+            "downshifts": int(acc[A_DOWN]),
+            "gears_used": gears_seen,
+            "cycle": cyc,
+            "max_slip": {"left": float(acc[A_MAX_SLIP_L]), "right": float(acc[A_MAX_SLIP_R])},
+            "energy_balance_error": float(imbalance / max(x[plant.X_E_ABS_IN], 1e-9)),
+            "energy_j": {"input_airgap": float(x[plant.X_E_AIRGAP]), "input_shaft": float(x[plant.X_E_IN_SHAFT]),
+                         "output_dynos": float(x[plant.X_E_OUT]), "losses": float(x[plant.X_E_LOSS]),
+                         "stored_change": float(e_stored)},
+            "idle": {"stops": int(acc[A_STOPS]),
+                     "min_rpm": float(acc[A_IDLE_MIN_RPM]) if acc[A_STOPS] else None,
+                     "max_rpm": float(acc[A_IDLE_MAX_RPM]) if acc[A_STOPS] else None},
+            "max_accel_mps2": float(acc[A_MAX_ACCEL]),
+            "nonfinite": bool(acc[A_NONFINITE]),
+            "final_gear": int(self.ps.tcu[tcu.S_GEAR]),
+        }
+
+
+def simulate(sc: Scenario, **kw) -> SimResult:
+    progress = kw.pop("progress", None)
+    return Simulation(sc, **kw).run(progress)
