@@ -44,7 +44,7 @@ SIGNALS = (
     Signal("output_dyno_speed_right_rad_s", "rad/s", "output_dyno", "right output dyno speed"),
     Signal("wheel_speed_left_rad_s", "rad/s", "wheels", "left wheel speed (dyno setpoint)"),
     Signal("wheel_speed_right_rad_s", "rad/s", "wheels", "right wheel speed (dyno setpoint)"),
-    Signal("wheel_slip_left", "-", "wheels", "left slip ratio (r w - v)/max(|r w|, |v|, 0.1 m/s)"),
+    Signal("wheel_slip_left", "-", "wheels", "left slip ratio (r w - v)/max(|r w|, |v|, 0.5 m/s)"),
     Signal("wheel_slip_right", "-", "wheels", "right slip ratio"),
     Signal("tire_force_left_n", "N", "wheels", "left longitudinal tire force"),
     Signal("tire_force_right_n", "N", "wheels", "right longitudinal tire force"),

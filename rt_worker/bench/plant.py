@@ -144,7 +144,9 @@ def step(bp, s, setp, tcu_rx, meas, tcu_tx, dt):
     for k in range(n_sub):
         frac = (k + 1.0) / n_sub
         for e in range(s.cap.shape[0]):
-            s.cap[e] += (s.cmd[e] * bp.cap_max[e] - s.cap[e]) * k_hyd
+            c = s.cap[e] + (s.cmd[e] * bp.cap_max[e] - s.cap[e]) * k_hyd
+            # an exponential decay ends in subnormal floats, which cost ~100x per operation: flush
+            s.cap[e] = c if c > 1e-6 else 0.0
         # input drive: mean setpoint through its lag, plus the crank-angle maps, through the current loop
         x[X_T_MEAN] += (setp[bi.SP_IN_TORQUE_MEAN_NM] - x[X_T_MEAN]) * k_sp
         cmd = x[X_T_MEAN]

@@ -15,6 +15,7 @@ from rt_worker.params import Param, ParamError, ParamSpec
 SPEC = ParamSpec("tire", [
     Param("relaxation_length_m", "m", 0.01, 2.0, "sigma, relaxation length of the elastic band"),
     Param("slip_max", "-", 0.2, 5.0, "band slip beyond which the tread slides (deflection limit)"),
+    Param("damping_s_per_m", "s/m", 0.0, 10.0, "band damping per newton of load: F += F_z d du/dt"),
     Param("burckhardt_c1", "-", 0.0, 2.0, "Burckhardt c1 per surface (ice, snow, wet, dry)", 4),
     Param("burckhardt_c2", "-", 1.0, 1000.0, "Burckhardt c2 per surface", 4),
     Param("burckhardt_c3", "-", 0.0, 2.0, "Burckhardt c3 per surface", 4),
@@ -89,6 +90,16 @@ def band_step(p, u, slip_speed, v_x, dt):
     u = (u + dt * slip_speed) / (1.0 + dt * abs(v_x) / p.relaxation_length_m)
     lim = p.slip_max * p.relaxation_length_m
     return min(max(u, -lim), lim)
+
+
+@njit(cache=True, inline="always")
+def band_force(p, peaks, u, u_rate, f_z, mu_peak):
+    """F_x of the band: elastic part F_z mu(u/sigma) plus tread damping. At v = 0 the relaxation term
+    vanishes and the wheel-on-band mode (about 40 Hz) would be undamped; the damping keeps the
+    launch and the stop free of chatter and, being on du/dt, lets a held tire hold without creep."""
+    f = f_z * (mu(p, peaks, u / p.relaxation_length_m, mu_peak) + p.damping_s_per_m * u_rate)
+    lim = 1.05 * f_z * mu_peak
+    return min(max(f, -lim), lim)
 
 
 @njit(cache=True, inline="always")

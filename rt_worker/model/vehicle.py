@@ -47,6 +47,9 @@ def validate(p, source):
         raise ParamError(f"{source}: slip_to_roll_force_share must be below roll_to_slip_force_share")
 
 
+# the slip ratio's denominator floor: below walking pace the ratio says little (a wheel stopping at
+# 1 km/h is "locked"), so it is taken relative to at least 0.5 m/s
+SLIP_SPEED_FLOOR = 0.5
 N_WHEELS = 3         # front left, front right, rear (lumped)
 ROLL = 0.0
 SLIP = 1.0
@@ -118,8 +121,9 @@ def step(p, tp, peaks, bp, body, wheels, brakes, shaft_l_nm, shaft_r_nm, brake_d
         if wheels[i, W_MODE] == SLIP:
             w = wheels[i, W_OMEGA]
             t_b = brake.torque(bp, brakes[i], w, cap, dt)
-            wheels[i, W_U] = tire.band_step(tp, wheels[i, W_U], r * w - v, v, dt)
-            fx = wheels[i, W_FZ] * tire.mu(tp, peaks, wheels[i, W_U] / tp.relaxation_length_m, mu_pk)
+            u_old = wheels[i, W_U]
+            wheels[i, W_U] = tire.band_step(tp, u_old, r * w - v, v, dt)
+            fx = tire.band_force(tp, peaks, wheels[i, W_U], (wheels[i, W_U] - u_old) / dt, wheels[i, W_FZ], mu_pk)
             wheels[i, W_OMEGA] = w + dt * (t_drive - fx * r - t_b) / j
             wheels[i, W_FX] = fx
             force += fx
@@ -152,7 +156,7 @@ def step(p, tp, peaks, bp, body, wheels, brakes, shaft_l_nm, shaft_r_nm, brake_d
         else:
             fx = wheels[i, W_FX]
             w = wheels[i, W_OMEGA]
-            kin = (r * w - v_new) / max(abs(r * w), abs(v_new), 0.1)
+            kin = (r * w - v_new) / max(abs(r * w), abs(v_new), SLIP_SPEED_FLOOR)
             if (abs(v_new) > p.slip_to_roll_speed_mps and abs(kin) < p.slip_to_roll_slip
                     and abs(fx) < p.slip_to_roll_force_share * mu_pk * fz):
                 # momentum reset: the wheel's angular momentum joins the body's
@@ -165,7 +169,7 @@ def step(p, tp, peaks, bp, body, wheels, brakes, shaft_l_nm, shaft_r_nm, brake_d
                 wheels[i, W_MODE] = ROLL
                 wheels[i, W_OMEGA] = v_new / r
         w = wheels[i, W_OMEGA]
-        wheels[i, W_SLIP] = (r * w - v_new) / max(abs(r * w), abs(v_new), 0.1)
+        wheels[i, W_SLIP] = (r * w - v_new) / max(abs(r * w), abs(v_new), SLIP_SPEED_FLOOR)
     # ROLL wheels follow the (possibly reset) body speed
     for i in range(N_WHEELS):
         if wheels[i, W_MODE] == ROLL:
