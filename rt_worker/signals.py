@@ -30,6 +30,7 @@ SIGNALS = (
     Signal("input_torque_airgap_nm", "N m", "input_dyno", "air-gap torque incl. the pulse"),
     Signal("input_shaft_torque_nm", "N m", "input_dyno", "input shaft torque meter"),
     Signal("crank_angle_rad", "rad", "input_dyno", "crank angle, 0..4 pi"),
+    Signal("combustion_mod_nm", "N m", "input_dyno", "combustion-pulse modulation k_c sent to the drive"),
     Signal("turbine_speed_rpm", "rpm", "transmission", "turbine speed"),
     Signal("gear", "-", "transmission", "engaged gear (-1 R, 0 N/P)"),
     Signal("gear_request", "-", "transmission", "ECU gear request"),

@@ -57,7 +57,8 @@ S_REQ = 6           # torque reduction requested
 S_LIMIT = 7         # torque ceiling asked for [N m]
 S_LOCKUP_STATE = 8  # 0 open, 1 slipping, 2 locked
 S_GARAGE = 9        # garage engagement progress 0..1
-N_STATE = 10
+S_LOCKUP_CMD = 10   # lock-up apply ramp 0..1
+N_STATE = 11
 
 RPM = 30.0 / 3.141592653589793
 
@@ -119,7 +120,8 @@ def step(p, gp, cp, x, cmd, cap, selector, gear_request, engine_torque_nm, w_pum
     lu = 0.0
     if (x[S_PHASE] == 0.0 and x[S_GEAR] >= p.lockup_min_gear and sel == 3
             and w_turbine * RPM > p.lockup_min_turbine_rpm):
-        lu = min(cap[gb.E_LOCKUP] / gp.lockup_capacity_nm + dt / p.lockup_ramp_s, 1.0)
+        lu = min(x[S_LOCKUP_CMD] + dt / p.lockup_ramp_s, 1.0)
+    x[S_LOCKUP_CMD] = lu
     cmd[gb.E_LOCKUP] = lu
     if lu <= 0.0:
         x[S_LOCKUP_STATE] = 0.0

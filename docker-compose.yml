@@ -1,0 +1,30 @@
+# Lab deployment: the backend (REST/WebSocket console) and the real-time worker, see DESIGN.md §1.
+# Both run the image `til:latest`, built from this repository (no Dockerfile yet: build and tag it
+# yourself until one lands, e.g. `docker build -t til:latest .`).
+# Neither `til serve` nor `til worker` exists yet; they come with the backend and worker issues.
+
+services:
+  backend:
+    image: til:latest
+    command: ["til", "serve"]
+    ports:
+      - "8000:8000"
+    volumes:
+      - ./data:/data
+    networks:
+      - til
+
+  rt_worker:
+    image: til:latest
+    command: ["til", "worker"]
+    # the 4 kHz loop busy-waits on a pinned core and raises its own scheduling priority
+    cap_add:
+      - SYS_NICE
+    cpuset: "1"
+    depends_on:
+      - backend
+    networks:
+      - til
+
+networks:
+  til: {}
