@@ -35,7 +35,7 @@ def tolerance_band(cycle, t0: float, t1: float, tol_mph: float = 2.0, window_s: 
 
 
 def zoom_window(tr, zoom_s: float | None) -> tuple[float, float]:
-    """~0.1 s of the pulse: at zoom_s, else the first steady (no shift) sample above 1500 rpm, else mid-run."""
+    """~0.1 s of the pulse from zoom_s, else from the first no-shift sample above 1500 rpm, else mid-run."""
     t = tr["time_s"]
     if zoom_s is None:
         hot = np.flatnonzero((tr["engine_speed_rpm"] > 1500.0) & (tr["shift_phase"] == 0))
@@ -84,9 +84,10 @@ def _engine(ax, tr):
 
 def _torque(ax, tr, window):
     t = tr["time_s"]
-    ax.plot(t, tr["input_torque_airgap_nm"], color="tab:blue", lw=0.3, alpha=0.6, label="air-gap (incl. pulse)")
+    ax.plot(t, tr["input_torque_airgap_nm"], color="tab:blue", lw=0.3, alpha=0.6,
+            label="air-gap (incl. pulse)")
     ax.plot(t, tr["engine_torque_mean_nm"], color="tab:orange", lw=0.9, label="engine mean (before cut)")
-    ax.plot(t, tr["input_torque_setpoint_nm"], color="k", lw=0.6, ls="--", label="setpoint (after cut)")
+    ax.plot(t, tr["input_torque_setpoint_nm"], color="k", lw=0.6, ls="--", label="dyno mean setpoint")
     ax.axvspan(*window, color="tab:red", alpha=0.5, lw=0, label="zoom window")
     ax.set_ylabel("input torque [N m]")
 
@@ -94,13 +95,13 @@ def _torque(ax, tr, window):
 def _zoom(ax, tr, window):
     t = tr["time_s"]
     sel = (t >= window[0]) & (t <= window[1])
-    rate = 1.0 / np.median(np.diff(t)) if t.size > 1 else float("nan")
+    rate = round(1.0 / np.median(np.diff(t))) if t.size > 1 else float("nan")
     ax.plot(t[sel], tr["input_torque_airgap_nm"][sel], ".-", lw=0.9, ms=3, label="air-gap")
     ax.plot(t[sel], tr["engine_torque_mean_nm"][sel], lw=0.9, label="engine mean")
     ax.plot(t[sel], tr["input_shaft_torque_nm"][sel], lw=0.9, label="input shaft meter")
     rpm = np.mean(tr["engine_speed_rpm"][sel]) if sel.any() else float("nan")
     ax.set_title(f"pulse zoom at {window[0]:.2f} s, {rpm:.0f} rpm, trace at {rate:.0f} Hz"
-                 + (" (too coarse for the pulse: record at >= 2 kHz)" if rate < 2000 else ""), fontsize=9)
+                 + (" (too coarse for the pulse: record at >= 1 kHz)" if rate < 1000 else ""), fontsize=9)
     ax.set_xlim(*window)
     ax.set_xlabel("time [s]")
     ax.set_ylabel("torque [N m]")
@@ -115,6 +116,8 @@ def _wheels(ax, tr):
     s.plot(t, tr["wheel_slip_left"], color="tab:red", lw=0.7, label="slip L")
     s.plot(t, tr["wheel_slip_right"], color="tab:purple", lw=0.7, ls="--", label="slip R")
     s.set_ylabel("slip ratio [-]")
+    lim = max(0.05, 1.1 * float(np.nanmax(np.abs(np.r_[tr["wheel_slip_left"], tr["wheel_slip_right"]]))))
+    s.set_ylim(-lim, lim)
     return s
 
 

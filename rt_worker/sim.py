@@ -211,6 +211,10 @@ class Simulation:
         sel = 3.0 if gear >= 1 else (1.0 if gear == -1 else 2.0)
         if self.prog.selector_t.shape[0]:
             sel = float(self.prog.selector_v[0])
+        elif self.prog.closed_loop:
+            sel = 3.0
+        if gear == 0 and sel == 3.0:   # standing in D: 1st engaged, turbine at rest (no start-up jerk)
+            gear = 1
         side.initial_state(mp, self.ms, self.prog, v0, w_eng, float(gear))
         plant.initial_state(bp, self.ps, w_eng, w_wheel, gear, sel)
         self.buf.meas[bi.M_IN_SPEED] = w_eng

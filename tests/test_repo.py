@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 import tomllib
@@ -21,6 +22,7 @@ def _last_command(script: str) -> str:
 def test_ci_runs_the_readme_test_command():
     ci = ROOT / ".ci" / "run"
     assert ci.is_file(), ".ci/run is missing"
+    assert os.access(ci, os.X_OK), ".ci/run is not executable"
     text = ci.read_text()
     assert text.startswith("#!/usr/bin/env bash") or text.startswith("#!/bin/bash")
     assert "set -euo pipefail" in text

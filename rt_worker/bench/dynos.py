@@ -36,13 +36,13 @@ OUTPUT_SPEC = ParamSpec("output_dyno", [
 
 
 @njit(cache=True, inline="always")
-def input_airgap(p, torque_now, command, speed, h):
-    """Current loop: air-gap torque after one sub-step towards `command`, within the limits."""
+def input_airgap(p, torque_now, mean_cmd, pulse_cmd, speed, h):
+    """Current loop: air-gap torque after one sub-step towards mean + pulse. The power limit (the
+    drive's continuous rating) bounds the mean; the pulse, zero-mean, only meets the peak torque."""
     lim = p.torque_max_nm
-    if abs(speed) > 1.0:
-        lim = min(lim, p.power_max_w / abs(speed))
-    command = min(max(command, -lim), lim)
-    return torque_now + (command - torque_now) * min(h / p.current_loop_lag_s, 1.0)
+    mean_lim = min(lim, p.power_max_w / abs(speed)) if abs(speed) > 1.0 else lim
+    cmd = min(max(min(max(mean_cmd, -mean_lim), mean_lim) + pulse_cmd, -lim), lim)
+    return torque_now + (cmd - torque_now) * min(h / p.current_loop_lag_s, 1.0)
 
 
 @njit(cache=True, inline="always")

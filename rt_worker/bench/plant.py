@@ -149,12 +149,12 @@ def step(bp, s, setp, tcu_rx, meas, tcu_tx, dt):
             s.cap[e] = c if c > 1e-6 else 0.0
         # input drive: mean setpoint through its lag, plus the crank-angle maps, through the current loop
         x[X_T_MEAN] += (setp[bi.SP_IN_TORQUE_MEAN_NM] - x[X_T_MEAN]) * k_sp
-        cmd = x[X_T_MEAN]
+        pulse = 0.0
         if pulse_on:
             gc = bp.g_c if cyl <= 0 else bp.g_c_misfire[cyl - 1]
-            cmd += (map_value(bp.g_in, x[X_THETA]) * setp[bi.SP_IN_INERTIA_MOD]
-                    + map_value(gc, x[X_THETA]) * setp[bi.SP_IN_COMBUSTION_MOD_NM])
-        x[X_T_AIRGAP] = dynos.input_airgap(ip, x[X_T_AIRGAP], cmd, q[gb.Q_IN], h)
+            pulse = (map_value(bp.g_in, x[X_THETA]) * setp[bi.SP_IN_INERTIA_MOD]
+                     + map_value(gc, x[X_THETA]) * setp[bi.SP_IN_COMBUSTION_MOD_NM])
+        x[X_T_AIRGAP] = dynos.input_airgap(ip, x[X_T_AIRGAP], x[X_T_MEAN], pulse, q[gb.Q_IN], h)
         t_pump, t_turb = tc.torques(bp.converter, q[gb.Q_IN], q[gb.Q_T])
         w_sl = q[gb.Q_C] + q[gb.Q_D]
         w_sr = q[gb.Q_C] - q[gb.Q_D]

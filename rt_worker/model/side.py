@@ -204,8 +204,11 @@ def step(mp, ms, prog, t, meas, rx, setp, tx, dt):
     misfire = misc[M_MISFIRE]
     if misfire > 0.5 and t_eff > 0.0:
         t_eff *= 1.0 - 1.0 / ep.cylinders   # one cylinder's combustion missing
+    # the firing-synchronous mean keeps the pulse out of the compensation; without a pulse the raw
+    # reading has no lag at all
     shaft_mean = firing_mean(ms, meas[bi.M_IN_TORQUE], w_e, dt)
-    t_set = engine.torque_setpoint(ep, t_eff, w_e, shaft_mean, mp.motor_inertia_kg_m2)
+    shaft = shaft_mean if misc[M_PULSE_ON] > 0.5 else meas[bi.M_IN_TORQUE]
+    t_set = engine.torque_setpoint(ep, t_eff, w_e, shaft, mp.motor_inertia_kg_m2)
     # combustion modulation at the load the engine now makes
     t_zero = engine.map_torque(ep, w_e, 0.0)
     t_full = engine.map_torque(ep, w_e, 1.0)
