@@ -17,7 +17,7 @@ from rt_worker.bench.plant import BenchParams
 from rt_worker.model import brake, driver, ecu, engine, tire, vehicle
 from rt_worker.model.side import ModelParams
 from rt_worker.model.torque_pulse import inertia_map, load_etp_maps
-from rt_worker.params import PARAMS_DIR, MAPS_DIR, ParamError, read_json
+from rt_worker.params import MAPS_DIR, PARAMS_DIR, ParamError, read_json
 
 # file stem -> (spec, extra validation or None)
 COMPONENTS = {

@@ -8,7 +8,7 @@ import pytest
 from rt_worker import scenario, sim
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def run_library(name: str, duration_s: float | None = None, overrides: tuple = ()):
     sc = scenario.load(name)
     if overrides:

@@ -52,8 +52,9 @@ def test_split_mu_launch_open_differential(run):
     tl = tr["halfshaft_torque_left_nm"][drive]
     tr_ = tr["halfshaft_torque_right_nm"][drive]
     assert np.allclose(np.mean(tl), np.mean(tr_), rtol=0.02)
-    fz_left = 0.5 * paramset.load().model.vehicle.front_static_share * paramset.load().model.vehicle.mass_kg * G
-    grip_left = tr["mu_left"][0] * fz_left * paramset.load().model.vehicle.wheel_radius_m
+    vp = paramset.load().model.vehicle
+    fz_left = 0.5 * vp.front_static_share * vp.mass_kg * G
+    grip_left = tr["mu_left"][0] * fz_left * vp.wheel_radius_m
     assert np.mean(tr_) < 1.5 * grip_left
     assert np.mean(tr["tire_force_right_n"][drive]) < 0.3 * tr["mu_right"][0] * fz_left
 
@@ -85,7 +86,8 @@ def test_reverse_launch_and_stops_through_zero(run):
     held = (tr["time_s"] > 7.5) & (tr["time_s"] < 8.9)
     v = tr["vehicle_speed_kmh"][held]
     assert np.max(np.abs(v)) < 0.05
-    assert np.count_nonzero(np.diff(np.sign(np.round(v, 3)))) < 4
+    late = (tr["time_s"] > 8.0) & (tr["time_s"] < 8.9)      # and any residual motion dies out
+    assert np.max(np.abs(tr["vehicle_speed_kmh"][late])) < 0.005
     end = tr["time_s"] > 17.0
     assert np.max(np.abs(tr["vehicle_speed_kmh"][end])) < 0.05
 
