@@ -107,7 +107,6 @@ def initial_state(bp, s, w_engine, w_wheel, gear, selector):
     s.x[X_SET_R] = w_wheel
     s.cap[:] = 0.0
     s.tcu[:] = 0.0
-    s.tcu[tcu.S_GEAR] = gear
     if gear != 0:
         e = gb.E_REVERSE if gear < 0 else gb.E_GEAR1 + gear - 1
         s.cap[e] = bp.cap_max[e]
