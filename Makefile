@@ -8,7 +8,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.til-install-stamp
 APT    := DEBIAN_FRONTEND=noninteractive apt-get
 
-.PHONY: run test bench lint venv docker-compose-cli
+.PHONY: run test bench lint venv docker-compose-cli etp-maps
 
 run: $(STAMP)
 	@mkdir -p out
@@ -20,6 +20,11 @@ test: $(STAMP) docker-compose-cli
 
 bench: $(STAMP)
 	$(BIN)/til bench
+
+# the shipped maps/etp/etp_maps.json: the stand-in campaign (deterministic, seeded), then identification
+etp-maps: $(STAMP)
+	$(BIN)/til etp synth --out data/etp-standin
+	$(BIN)/til etp identify data/etp-standin --out maps/etp/etp_maps.json --report maps/etp/identification.png
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -7,6 +7,7 @@ import json
 import sys
 
 from rt_worker.cycles import CycleError
+from rt_worker.etp import commands as etp_commands
 from rt_worker.params import ParamError
 
 EXIT_BAD_INPUT = 2
@@ -82,6 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--repeats", type=int, default=3, help="runs to take the median of")
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_bench)
+    etp_commands.add_parser(sub)
     return p
 
 

@@ -50,9 +50,8 @@ def list_sets() -> list[str]:
     return sorted(p.name for p in PARAMS_DIR.iterdir() if p.is_dir())
 
 
-def load(name_or_dir: str | Path = "reference", overrides: dict | None = None) -> ParameterSet:
-    """Load and validate a set; overrides {"component.key": value} replace single values (scenarios use
-    them for variants) and are validated like the files."""
+def load_components(name_or_dir: str | Path = "reference", overrides: dict | None = None):
+    """(folder, raw values, validated tuples) of every component of a set, without the ETP maps."""
     folder = Path(name_or_dir)
     if not folder.is_dir():
         folder = PARAMS_DIR / str(name_or_dir)
@@ -75,7 +74,17 @@ def load(name_or_dir: str | Path = "reference", overrides: dict | None = None) -
         tuples[stem] = spec.build(raw[stem], src)
         if check is not None:
             check(tuples[stem], src)
-    etp = load_etp_maps(ETP_MAPS)
+    return folder, raw, tuples
+
+
+def load(name_or_dir: str | Path = "reference", overrides: dict | None = None,
+         etp_maps: str | Path | None = None) -> ParameterSet:
+    """Load and validate a set; overrides {"component.key": value} replace single values (scenarios use
+    them for variants) and are validated like the files. etp_maps: another crank-angle map file than
+    maps/etp/etp_maps.json (e.g. one just identified)."""
+    folder, raw, tuples = load_components(name_or_dir, overrides)
+    etp_path = Path(etp_maps) if etp_maps is not None else ETP_MAPS
+    etp = load_etp_maps(etp_path)
     e = tuples["engine"]
     g_in = inertia_map(e.bore_m, e.stroke_m, e.conrod_m, e.reciprocating_mass_kg, int(e.cylinders))
     gp = tuples["gearbox"]
@@ -88,5 +97,5 @@ def load(name_or_dir: str | Path = "reference", overrides: dict | None = None) -
                         int(ip.playback_substeps), gb.element_rows(gp), gb.element_capacity(gp),
                         gb.inertias(gp, ip.rotor_inertia_kg_m2, tuples["torque_converter"].pump_inertia_kg_m2),
                         g_in, etp.g_c, etp.g_c_misfire)
-    blob = json.dumps(raw, sort_keys=True).encode() + ETP_MAPS.read_bytes()
+    blob = json.dumps(raw, sort_keys=True).encode() + etp_path.read_bytes()
     return ParameterSet(folder.name, model, bench, raw, hashlib.sha256(blob).hexdigest())

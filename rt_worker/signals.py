@@ -9,6 +9,8 @@ from collections import namedtuple
 
 import numpy as np
 
+from rt_worker.model.torque_pulse import N_KC_MAX
+
 Signal = namedtuple("Signal", "name unit topic description")
 
 SIGNALS = (
@@ -30,7 +32,8 @@ SIGNALS = (
     Signal("input_torque_airgap_nm", "N m", "input_dyno", "air-gap torque incl. the pulse"),
     Signal("input_shaft_torque_nm", "N m", "input_dyno", "input shaft torque meter"),
     Signal("crank_angle_rad", "rad", "input_dyno", "crank angle, 0..4 pi"),
-    Signal("combustion_mod_nm", "N m", "input_dyno", "combustion-pulse modulation k_c sent to the drive"),
+    *[Signal(f"combustion_mod_{j + 1}_nm", "N m", "input_dyno", f"combustion modulation k_c,{j + 1} sent to the drive")
+      for j in range(N_KC_MAX)],
     Signal("turbine_speed_rpm", "rpm", "transmission", "turbine speed"),
     Signal("gear", "-", "transmission", "engaged gear (-1 R, 0 N/P)"),
     Signal("gear_request", "-", "transmission", "ECU gear request"),

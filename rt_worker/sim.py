@@ -79,7 +79,8 @@ def record(row, t, mp, ms, bp, ps, b):
     row[CH.input_torque_airgap_nm] = ps.x[plant.X_T_AIRGAP]
     row[CH.input_shaft_torque_nm] = b.meas[bi.M_IN_TORQUE]
     row[CH.crank_angle_rad] = ps.x[plant.X_THETA]
-    row[CH.combustion_mod_nm] = b.setp[bi.SP_IN_COMBUSTION_MOD_NM]
+    for j in range(bi.N_KC_MAX):
+        row[CH.combustion_mod_1_nm + j] = b.setp[bi.SP_IN_KC + j]
     row[CH.turbine_speed_rpm] = ps.q[gb.Q_T] * 30.0 / np.pi
     row[CH.gear] = ps.tcu[tcu.S_GEAR]
     row[CH.gear_request] = o[side.O_GEAR_REQ]

@@ -21,6 +21,9 @@ INPUT_SPEC = ParamSpec("input_dyno", [
     Param("power_max_w", "W", 1e3, 2e6, "power limit"),
     Param("torque_meter_resolution_nm", "N m", 0.0, 5.0, "quantisation of the shaft torque meter"),
     Param("playback_substeps", "-", 1.0, 64.0, "plant sub-steps per tick (the drive's map playback)"),
+    Param("map_playback_lead_s", "s", 0.0, 0.001,
+          "the drive reads the crank-angle maps this far ahead of the encoder angle, cancelling its "
+          "current-loop and sampling delay (else the 6th order lags ~11 deg at 6000 rpm)"),
 ], __name__)
 
 OUTPUT_SPEC = ParamSpec("output_dyno", [

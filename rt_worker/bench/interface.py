@@ -10,16 +10,18 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
+from rt_worker.model.torque_pulse import N_KC_MAX
+
 # setpoints, model -> bench
 SP_IN_TORQUE_MEAN_NM = 0     # input dyno mean torque setpoint
 SP_IN_INERTIA_MOD = 1        # inertia-pulse modulation, omega^2 [rad^2/s^2]
-SP_IN_COMBUSTION_MOD_NM = 2  # combustion-pulse modulation k_c
-SP_IN_PULSE_MAP = 3          # 0: normal combustion map, n: misfire map of cylinder n
-SP_IN_PULSE_ON = 4           # 1: the drive plays the crank-angle maps
-SP_OUT_SPEED_L = 5           # left output dyno speed setpoint [rad/s]
-SP_OUT_SPEED_R = 6           # right output dyno speed setpoint [rad/s]
-SP_SELECTOR = 7              # shift-lever actuator: 0 P, 1 R, 2 N, 3 D
-N_SETPOINTS = 8
+SP_IN_PULSE_MAP = 2          # 0: normal combustion maps, n: misfire maps of cylinder n
+SP_IN_PULSE_ON = 3           # 1: the drive plays the crank-angle maps
+SP_OUT_SPEED_L = 4           # left output dyno speed setpoint [rad/s]
+SP_OUT_SPEED_R = 5           # right output dyno speed setpoint [rad/s]
+SP_SELECTOR = 6              # shift-lever actuator: 0 P, 1 R, 2 N, 3 D
+SP_IN_KC = 7                 # first of N_KC_MAX combustion modulation factors k_c,j [N m], one per basis map
+N_SETPOINTS = SP_IN_KC + N_KC_MAX
 
 # measurements, bench -> model
 M_IN_SPEED = 0               # input dyno encoder speed [rad/s] (mean over the tick)

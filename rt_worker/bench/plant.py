@@ -15,7 +15,7 @@ from rt_worker.bench import dynos, tcu
 from rt_worker.bench import gearbox as gb
 from rt_worker.bench import interface as bi
 from rt_worker.bench import torque_converter as tc
-from rt_worker.model.torque_pulse import FOUR_PI, map_value
+from rt_worker.model.torque_pulse import FOUR_PI, combustion_pulse, map_value
 
 
 class BenchParams(NamedTuple):
@@ -29,8 +29,8 @@ class BenchParams(NamedTuple):
     cap_max: np.ndarray       # element capacities at full pressure
     inertia: np.ndarray       # DOF inertias
     g_in: np.ndarray          # inertia-pulse map (per omega^2)
-    g_c: np.ndarray           # combustion map
-    g_c_misfire: np.ndarray   # one per cylinder
+    g_c: np.ndarray           # combustion basis maps (n_basis, n_points)
+    g_c_misfire: np.ndarray   # the same with one cylinder misfiring (n_cyl, n_basis, n_points)
 
 
 class PlantState(NamedTuple):
@@ -151,8 +151,10 @@ def step(bp, s, setp, tcu_rx, meas, tcu_tx, dt):
         pulse = 0.0
         if pulse_on:
             gc = bp.g_c if cyl <= 0 else bp.g_c_misfire[cyl - 1]
-            pulse = (map_value(bp.g_in, x[X_THETA]) * setp[bi.SP_IN_INERTIA_MOD]
-                     + map_value(gc, x[X_THETA]) * setp[bi.SP_IN_COMBUSTION_MOD_NM])
+            # played ahead of the encoder angle by the drive's current-loop and sampling delay
+            theta = x[X_THETA] + q[gb.Q_IN] * ip.map_playback_lead_s
+            pulse = (map_value(bp.g_in, theta) * setp[bi.SP_IN_INERTIA_MOD]
+                     + combustion_pulse(theta, setp, bi.SP_IN_KC, gc))
         x[X_T_AIRGAP] = dynos.input_airgap(ip, x[X_T_AIRGAP], x[X_T_MEAN], pulse, q[gb.Q_IN], h)
         t_pump, t_turb = tc.torques(bp.converter, q[gb.Q_IN], q[gb.Q_T])
         w_sl = q[gb.Q_C] + q[gb.Q_D]

@@ -45,7 +45,7 @@ class ModelParams(NamedTuple):
     driver: tuple
     kc_speed_rpm: np.ndarray
     kc_pedal: np.ndarray
-    kc_table: np.ndarray
+    kc_table: np.ndarray          # (n_basis, n_speed, n_pedal)
     motor_inertia_kg_m2: float    # the input dyno's J_motor, for inertia compensation (eq. 2)
 
 
@@ -201,6 +201,7 @@ def step(mp, ms, prog, t, meas, rx, setp, tx, dt):
     t_mean = engine.step(ep, ms.engine, t_req, dt)
     cut = ecu.torque_cut(mp.cut, ms.ecu, rx[RX_REQ], rx[RX_GEAR], rx[RX_TARGET], pedal, t_mean, dt)
     t_eff = t_mean - cut
+    t_fired = t_eff  # what each firing cylinder makes: the combustion maps are looked up at this load
     misfire = misc[M_MISFIRE]
     if misfire > 0.5 and t_eff > 0.0:
         t_eff *= 1.0 - 1.0 / ep.cylinders   # one cylinder's combustion missing
@@ -212,11 +213,15 @@ def step(mp, ms, prog, t, meas, rx, setp, tx, dt):
     # combustion modulation at the load the engine now makes
     t_zero = engine.map_torque(ep, w_e, 0.0)
     t_full = engine.map_torque(ep, w_e, 1.0)
-    load = min(max((t_eff - t_zero) / max(t_full - t_zero, 1.0), 0.0), 1.0)
-    kc = kc_lookup(rpm, load ** (1.0 / ep.pedal_progression), mp.kc_speed_rpm, mp.kc_pedal, mp.kc_table)
+    load = min(max((t_fired - t_zero) / max(t_full - t_zero, 1.0), 0.0), 1.0)
+    pedal_eq = load ** (1.0 / ep.pedal_progression)
+    for j in range(bi.N_KC_MAX):
+        kc = 0.0
+        if j < mp.kc_table.shape[0] and w_e > 10.0:
+            kc = kc_lookup(rpm, pedal_eq, mp.kc_speed_rpm, mp.kc_pedal, mp.kc_table[j])
+        setp[bi.SP_IN_KC + j] = kc
     setp[bi.SP_IN_TORQUE_MEAN_NM] = t_set
     setp[bi.SP_IN_INERTIA_MOD] = w_e * w_e
-    setp[bi.SP_IN_COMBUSTION_MOD_NM] = kc if w_e > 10.0 else 0.0
     setp[bi.SP_IN_PULSE_MAP] = misfire
     setp[bi.SP_IN_PULSE_ON] = misc[M_PULSE_ON]
     setp[bi.SP_SELECTOR] = selector

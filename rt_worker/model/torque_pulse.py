@@ -1,7 +1,10 @@
 """Engine torque pulse (ETP): crank-angle maps and their run-time playback (DESIGN 3.2, paper section C).
 
-The RT model sends only the mean torque and the modulation factors (omega^2 for inertia, k_c for
+The RT model sends only the mean torque and the modulation factors (omega^2 for inertia, k_c,j for
 combustion) over the 4 kHz link; the drive holds the pulse shapes as 720-deg crank-angle maps.
+The combustion pulse is a short sum over basis maps, sum_j k_c,j(speed, pedal) g_c,j(theta): one shape
+scaled by one factor (the paper's form) cannot follow the burn phasing moving with speed and load; a few
+basis maps from the identification's SVD follow it to about 1 % (rt_worker/etp/identify.py).
 Angles: crank angle 0 = TDC firing of cylinder 1, one map spans the 4-stroke cycle (0..4*pi rad).
 Map sample k sits at theta = k * 4*pi / n_points.
 """
@@ -18,7 +21,8 @@ from numba import njit
 
 FOUR_PI = 4.0 * math.pi
 MAP_FORMAT = "til-etp-maps"
-MAP_VERSION = 1
+MAP_VERSION = 2
+N_KC_MAX = 4  # combustion basis maps the drive holds (fixed setpoint slots on the link)
 
 
 def cylinder_phase_offsets_rad(n_cyl: int = 4, firing_order: tuple[int, ...] = (1, 3, 4, 2)) -> np.ndarray:
@@ -90,9 +94,12 @@ def map_value(table, theta_rad):
 
 
 @njit(cache=True, inline="always")
-def pulse_torque(theta_rad, omega_rad_s, k_c, g_in, g_c):
-    """Zero-mean pulse torque [N m] the drive superimposes on the mean setpoint."""
-    return map_value(g_in, theta_rad) * omega_rad_s * omega_rad_s + k_c * map_value(g_c, theta_rad)
+def combustion_pulse(theta_rad, k_c, first, g_c):
+    """Combustion pulse [N m]: sum_j k_c[first + j] * g_c[j](theta) over the basis maps g_c (n_basis, n)."""
+    out = 0.0
+    for j in range(g_c.shape[0]):
+        out += k_c[first + j] * map_value(g_c[j], theta_rad)
+    return out
 
 
 @njit(cache=True, inline="always")
@@ -118,11 +125,11 @@ def kc_lookup(speed_rpm, pedal, kc_speed_rpm, kc_pedal, kc_table):
 
 
 class EtpMaps(NamedTuple):
-    g_c: np.ndarray  # (n_points,) combustion pulse shape, zero mean, max |g_c| = 1 at the reference point
-    g_c_misfire: np.ndarray  # (n_cyl, n_points) row i: cylinder i+1 misfiring, same scale as g_c
+    g_c: np.ndarray  # (n_basis, n_points) combustion basis maps, each zero mean, max |g_c,j| = 1
+    g_c_misfire: np.ndarray  # (n_cyl, n_basis, n_points) [i]: the basis with cylinder i+1 misfiring
     kc_speed_rpm: np.ndarray  # (n_speed,) strictly increasing
     kc_pedal: np.ndarray  # (n_pedal,) strictly increasing, within 0..1
-    kc_table: np.ndarray  # (n_speed, n_pedal) k_c [N m]; combustion pulse = k_c * g_c(theta)
+    kc_table: np.ndarray  # (n_basis, n_speed, n_pedal) k_c,j [N m]; pulse = sum_j k_c,j g_c,j(theta)
     provenance: dict
 
 
@@ -138,7 +145,8 @@ def save_etp_maps(path, maps: EtpMaps, provenance: dict) -> None:
     doc = {
         "format": MAP_FORMAT,
         "version": MAP_VERSION,
-        "n_points": int(len(maps.g_c)),
+        "n_points": int(maps.g_c.shape[1]),
+        "n_basis": int(maps.g_c.shape[0]),
         "angle_convention": "sample k at theta = k*720/n_points deg, 0 = TDC firing of cylinder 1",
         "g_c": _sig6(maps.g_c),
         "g_c_misfire": _sig6(maps.g_c_misfire),
@@ -160,22 +168,22 @@ def _validate(where: str, arr: dict) -> None:
         if not np.all(np.isfinite(a)):
             fail(key, "contains non-finite values")
     g_c = arr["g_c"]
-    if g_c.ndim != 1 or g_c.size < 8:
-        fail("g_c", f"expected a 1-D map of >= 8 points, got shape {g_c.shape}")
-    if abs(g_c.mean()) > 1e-3 * max(np.abs(g_c).max(), 1e-12):
-        fail("g_c", f"mean {g_c.mean():.3g} is not zero (the mean torque travels separately)")
+    if g_c.ndim != 2 or not 1 <= g_c.shape[0] <= N_KC_MAX or g_c.shape[1] < 8:
+        fail("g_c", f"expected (n_basis <= {N_KC_MAX}, n_points >= 8) basis maps, got shape {g_c.shape}")
+    if np.any(np.abs(g_c.mean(axis=1)) > 1e-3 * np.maximum(np.abs(g_c).max(axis=1), 1e-12)):
+        fail("g_c", "a basis map's mean is not zero (the mean torque travels separately)")
     mis = arr["g_c_misfire"]
-    if mis.ndim != 2 or mis.shape[1] != g_c.size or mis.shape[0] < 1:
-        fail("g_c_misfire", f"expected (n_cyl, {g_c.size}), got shape {mis.shape}")
+    if mis.ndim != 3 or mis.shape[1:] != g_c.shape or mis.shape[0] < 1:
+        fail("g_c_misfire", f"expected (n_cyl, {g_c.shape[0]}, {g_c.shape[1]}), got shape {mis.shape}")
     for key in ("kc_speed_rpm", "kc_pedal"):
         g = arr[key]
         if g.ndim != 1 or g.size < 2 or np.any(np.diff(g) <= 0):
             fail(key, "expected a strictly increasing 1-D grid of >= 2 points")
     if arr["kc_pedal"][0] < 0 or arr["kc_pedal"][-1] > 1:
         fail("kc_pedal", "pedal grid must lie within 0..1")
-    shape = (arr["kc_speed_rpm"].size, arr["kc_pedal"].size)
+    shape = (g_c.shape[0], arr["kc_speed_rpm"].size, arr["kc_pedal"].size)
     if arr["kc_table"].shape != shape:
-        fail("kc_table", f"expected shape {shape} (speed x pedal), got {arr['kc_table'].shape}")
+        fail("kc_table", f"expected shape {shape} (basis x speed x pedal), got {arr['kc_table'].shape}")
 
 
 def load_etp_maps(path) -> EtpMaps:
@@ -197,8 +205,10 @@ def load_etp_maps(path) -> EtpMaps:
             arr[key] = np.asarray(doc[key], dtype=float)
         except (TypeError, ValueError) as e:
             raise ValueError(f"{where}: key '{key}': not a numeric array ({e})") from e
-    if doc.get("n_points") != arr["g_c"].size:
-        raise ValueError(f"{where}: key 'n_points': {doc.get('n_points')!r} != len(g_c) {arr['g_c'].size}")
+    shape = arr["g_c"].shape
+    if arr["g_c"].ndim != 2 or doc.get("n_points") != shape[1] or doc.get("n_basis") != shape[0]:
+        raise ValueError(f"{where}: keys 'n_basis', 'n_points': {doc.get('n_basis')!r} x {doc.get('n_points')!r} "
+                         f"do not match g_c's shape {shape}")
     _validate(where, arr)
     prov = doc.get("provenance")
     if not isinstance(prov, dict):

@@ -7,12 +7,12 @@ import pytest
 from rt_worker.analysis.orders import map_orders
 from rt_worker.model.torque_pulse import (
     EtpMaps,
+    combustion_pulse,
     cylinder_phase_offsets_rad,
     inertia_map,
     kc_lookup,
     load_etp_maps,
     map_value,
-    pulse_torque,
     save_etp_maps,
     slider_crank,
 )
@@ -76,12 +76,12 @@ def test_map_value_interpolates_and_is_periodic():
     assert map_value(table, -0.5 * step) == pytest.approx(359.5)
 
 
-def test_pulse_torque_combines_maps():
-    g_in = np.sin(np.arange(720) * 4 * math.pi / 720 * 2)
-    g_c = np.cos(np.arange(720) * 4 * math.pi / 720 * 2)
-    th = 0.3
-    got = pulse_torque(th, 200.0, 50.0, g_in, g_c)
-    assert got == pytest.approx(math.sin(0.6) * 200.0**2 + 50.0 * math.cos(0.6), rel=1e-4)
+def test_combustion_pulse_sums_the_basis_maps_with_their_factors():
+    th = np.arange(720) * 4 * math.pi / 720
+    g_c = np.stack([np.cos(2 * th), np.sin(4 * th)])
+    setp = np.array([9.0, 9.0, 50.0, -20.0, 9.0])  # factors at slots 2, 3; the rest must not be read
+    got = combustion_pulse(0.3, setp, 2, g_c)
+    assert got == pytest.approx(50.0 * math.cos(0.6) - 20.0 * math.sin(1.2), abs=0.01)  # 1-deg linear interp
 
 
 def test_kc_lookup_bilinear_and_clamped():
@@ -97,13 +97,13 @@ def test_kc_lookup_bilinear_and_clamped():
 
 def _maps():
     th = np.arange(720) * 4 * math.pi / 720
-    g = np.cos(2 * th)
+    g = np.stack([np.cos(2 * th), np.sin(2 * th)])
     return EtpMaps(
         g,
         np.stack([g] * 4),
         np.array([1000.0, 3000.0]),
         np.array([0.0, 1.0]),
-        np.array([[1.0, 2.0], [3.0, 4.0]]),
+        np.array([[[1.0, 2.0], [3.0, 4.0]], [[0.1, 0.2], [0.3, 0.4]]]),
         {},
     )
 
@@ -113,19 +113,20 @@ def test_save_load_roundtrip(tmp_path):
     save_etp_maps(p, _maps(), {"generator": "test"})
     m = load_etp_maps(p)
     np.testing.assert_allclose(m.g_c, _maps().g_c, rtol=1e-5, atol=1e-6)
-    assert m.g_c_misfire.shape == (4, 720) and m.kc_table.shape == (2, 2)
+    assert m.g_c_misfire.shape == (4, 2, 720) and m.kc_table.shape == (2, 2, 2)
     assert m.provenance == {"generator": "test"}
 
 
 @pytest.mark.parametrize(
     "key, value",
     [
-        ("kc_table", [[1.0, 2.0, 3.0], [3.0, 4.0, 5.0]]),
+        ("kc_table", [[[1.0, 2.0, 3.0], [3.0, 4.0, 5.0]]] * 2),
+        ("kc_table", [[[1.0, 2.0], [3.0, 4.0]]]),
         ("kc_speed_rpm", [3000.0, 1000.0]),
         ("kc_pedal", [0.0, 1.5]),
-        ("g_c_misfire", [[0.0] * 10]),
+        ("g_c_misfire", [[[0.0] * 10]]),
         ("g_c", None),
-        ("kc_table", [[1.0, "nan"], [3.0, 4.0]]),
+        ("kc_table", [[[1.0, "nan"], [3.0, 4.0]]] * 2),
     ],
 )
 def test_load_rejects_bad_file_naming_key(tmp_path, key, value):
@@ -135,7 +136,7 @@ def test_load_rejects_bad_file_naming_key(tmp_path, key, value):
     if value is None:
         del doc[key]
     else:
-        doc[key] = [[float(v) for v in row] for row in value] if isinstance(value[0], list) else value
+        doc[key] = value
     p.write_text(json.dumps(doc).replace('"nan"', "NaN"))
     with pytest.raises(ValueError) as e:
         load_etp_maps(p)
@@ -146,7 +147,7 @@ def test_load_rejects_nonzero_mean(tmp_path):
     p = tmp_path / "bad.json"
     save_etp_maps(p, _maps(), {})
     doc = json.loads(p.read_text())
-    doc["g_c"] = [v + 0.5 for v in doc["g_c"]]
+    doc["g_c"][1] = [v + 0.5 for v in doc["g_c"][1]]
     p.write_text(json.dumps(doc))
     with pytest.raises(ValueError, match="'g_c'"):
         load_etp_maps(p)

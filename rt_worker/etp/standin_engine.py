@@ -1,5 +1,5 @@
-"""Physics stand-in for a real engine on a torque sensor (DESIGN 3.2): the "measurement" the ETP maps are
-identified from.  Never used inside the RT model.
+"""Physics stand-in for a real engine on a torque sensor (DESIGN 3.2): the crank torque that the rig
+stand-in (etp/rig.py) records, and the maps are identified from.  Never used inside the RT model.
 
 Single-zone closed-cycle model per cylinder with a Wiebe burn and constant gamma.  With constant gamma the
 pressure ODE dp/dth = [(g-1) Q xb' - g p V']/V is linear in (p_ivc, Q); its exact solution is
@@ -13,21 +13,13 @@ exhaust, -360..-180 intake.  Crank angle theta = psi + phase of that cylinder (f
 
 from __future__ import annotations
 
-import argparse
-import datetime as dt
 import functools
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 
-from rt_worker.model.torque_pulse import (
-    FOUR_PI,
-    EtpMaps,
-    cylinder_phase_offsets_rad,
-    save_etp_maps,
-    slider_crank,
-)
+from rt_worker.model.torque_pulse import FOUR_PI, cylinder_phase_offsets_rad, slider_crank
 
 
 @dataclass(frozen=True)
@@ -235,80 +227,9 @@ def mean_gas_torque(speed_rpm: float, pedal: float, misfire_cyl=None, p: Standin
     return float(crank_torque(theta, speed_rpm, pedal, misfire_cyl, include_inertia=False, params=p).mean())
 
 
-def build_standin_maps(
-    speeds_rpm,
-    pedals,
-    ref_speed_rpm: float = 2000.0,
-    ref_pedal: float = 1.0,
-    n_points: int = 720,
-    params: StandinParams = DEFAULT_PARAMS,
-) -> EtpMaps:
-    """Identify g_c, the misfire maps and k_c from the stand-in, as the paper does from measurements:
-    zero-mean gas pulse (mean and inertia removed), shape from the reference point, scaled to max|g_c| = 1
-    so k_c is in N m; k_c at each grid point is the least-squares projection of its pulse onto g_c."""
-    theta = np.arange(n_points) * (FOUR_PI / n_points)
-
-    def pulse(speed, pedal, mis=None):
-        tq = crank_torque(theta, speed, pedal, mis, include_inertia=False, params=params)
-        return tq - tq.mean()
-
-    g_ref = pulse(ref_speed_rpm, ref_pedal)
-    scale = np.abs(g_ref).max()
-    g_c = g_ref / scale
-    mis = np.array([pulse(ref_speed_rpm, ref_pedal, c) / scale for c in range(1, params.n_cyl + 1)])
-    speeds = np.asarray(speeds_rpm, dtype=float)
-    peds = np.asarray(pedals, dtype=float)
-    kc = np.empty((speeds.size, peds.size))
-    resid = np.empty_like(kc)  # residual rms / pulse rms: how well one shape represents each point
-    gg = g_c @ g_c
-    for i, n in enumerate(speeds):
-        for j, ped in enumerate(peds):
-            y = pulse(n, ped)
-            kc[i, j] = (y @ g_c) / gg
-            resid[i, j] = np.std(y - kc[i, j] * g_c) / max(np.std(y), 1e-9)
-    prov = {
-        "reference": {"speed_rpm": ref_speed_rpm, "pedal": ref_pedal, "scale_nm": float(scale)},
-        "fit_worst_relative_residual_rms": round(float(resid.max()), 4),
-        "fit_relative_residual_rms": np.round(resid, 3).tolist(),
-    }
-    return EtpMaps(g_c, mis, speeds, peds, kc, prov)
-
-
-DEFAULT_SPEEDS_RPM = (800, 1000, 1250, 1500, 2000, 2500, 3000, 3500, 4000, 4500, 5000, 5500, 6000, 6500)
-DEFAULT_PEDALS = (0.0, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.8, 1.0)
-
-
-def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description="Write ETP maps identified from the physics stand-in engine")
-    ap.add_argument("--out", default="maps/etp/etp_maps.json")
-    ap.add_argument("--ref-speed", type=float, default=2000.0)
-    ap.add_argument("--ref-pedal", type=float, default=1.0)
-    a = ap.parse_args(argv)
-    p = DEFAULT_PARAMS
-    maps = build_standin_maps(DEFAULT_SPEEDS_RPM, DEFAULT_PEDALS, a.ref_speed, a.ref_pedal, params=p)
-    # plausibility: calibrated heat release vs fuel energy of the trapped stoichiometric charge
-    v_ivc = (
-        p.v_clearance_m3 + p.piston_area_m2 * slider_crank(math.radians(p.ivc_deg), p.stroke_m, p.conrod_m)[0]
-    )
-    q_ratio = {}
-    for n in (1000, 2000, 4000, 6000):
-        m_air = operating_conditions(p, n, 1.0)["p_int"] * v_ivc / (287.0 * p.t_ivc_k)
-        q_ratio[str(n)] = round(_q_full(p, float(n)) / (m_air / p.afr * p.lhv_j_kg), 3)
-    prov = {
-        "generator": "rt_worker.model.combustion_standin (physics stand-in, not a measured engine)",
-        "date_utc": dt.datetime.now(dt.UTC).replace(microsecond=0).isoformat(),
-        "parameters": asdict(p),
-        "grid": {"speed_rpm": list(DEFAULT_SPEEDS_RPM), "pedal": list(DEFAULT_PEDALS), "n_points": 720},
-        "mean_torque": "not in the maps: the RT model commands it; maps are zero-mean",
-        "q_full_over_fuel_energy_full_pedal": q_ratio,
-        **maps.provenance,
-    }
-    save_etp_maps(a.out, maps, prov)
-    print(
-        f"wrote {a.out}: reference scale {prov['reference']['scale_nm']:.1f} N m, "
-        f"worst fit residual {prov['fit_worst_relative_residual_rms']:.3f}"
-    )
-
-
-if __name__ == "__main__":
-    main()
+def heat_release_over_fuel_energy(speed_rpm: float, p: StandinParams = DEFAULT_PARAMS) -> float:
+    """Calibrated full-pedal heat release over the fuel energy of the trapped stoichiometric charge: a
+    plausibility figure for the calibration (a real SI engine releases ~0.8-0.95 of it as heat)."""
+    v_ivc = p.v_clearance_m3 + p.piston_area_m2 * slider_crank(math.radians(p.ivc_deg), p.stroke_m, p.conrod_m)[0]
+    m_air = operating_conditions(p, speed_rpm, 1.0)["p_int"] * v_ivc / (287.0 * p.t_ivc_k)
+    return _q_full(p, float(speed_rpm)) / (m_air / p.afr * p.lhv_j_kg)

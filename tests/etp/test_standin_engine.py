@@ -1,12 +1,11 @@
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from rt_worker.analysis.orders import map_orders, order_spectrum
-from rt_worker.model import combustion_standin as cs
-from rt_worker.model.torque_pulse import inertia_map, kc_lookup, load_etp_maps
+from rt_worker.etp import standin_engine as cs
+from rt_worker.model.torque_pulse import inertia_map
 
 FULL_LOAD = {1000: 170, 2000: 210, 3000: 220, 4000: 228, 4900: 233, 5500: 225, 6000: 215, 6500: 200}
 THETA = np.arange(7200) * (4 * math.pi / 7200)
@@ -75,28 +74,6 @@ def test_variation_and_noise_deterministic_and_chunk_invariant():
     assert order_spectrum(th, whole, (0.5,))[0.5][0] > order_spectrum(th, steady, (0.5,))[0.5][0]
 
 
-def test_build_maps_reproduces_pulse_and_writes_loadable_file(tmp_path):
-    maps = cs.build_standin_maps([1000, 3000, 6000], [0.0, 0.5, 1.0], ref_speed_rpm=3000, ref_pedal=1.0)
-    assert abs(maps.g_c.mean()) < 1e-9 and np.abs(maps.g_c).max() == pytest.approx(1.0)
-    th = np.arange(720) * (4 * math.pi / 720)
-    y = cs.crank_torque(th, 3000, 1.0, include_inertia=False)
-    kc = kc_lookup(3000.0, 1.0, maps.kc_speed_rpm, maps.kc_pedal, maps.kc_table)
-    np.testing.assert_allclose(kc * maps.g_c, y - y.mean(), atol=1e-6 * np.abs(y).max())
-    # misfire maps: strong 0.5 order, normal map none; kc scales them to the real misfire pulse
-    assert map_orders(maps.g_c, (0.5,))[0.5][0] < 1e-9
-    for k in range(4):
-        assert map_orders(maps.g_c_misfire[k], (0.5,))[0.5][0] > 0.1
-        ym = cs.crank_torque(th, 3000, 1.0, misfire_cyl=k + 1, include_inertia=False)
-        np.testing.assert_allclose(kc * maps.g_c_misfire[k], ym - ym.mean(), atol=1e-6 * np.abs(ym).max())
-    assert np.all(np.diff(maps.kc_table[1]) > 0)  # more pedal, stronger combustion pulse
-    p = tmp_path / "etp.json"
-    cs.main(["--out", str(p), "--ref-speed", "2000"])
-    m = load_etp_maps(p)
-    assert m.g_c_misfire.shape == (4, 720)
-    assert m.provenance["reference"]["speed_rpm"] == 2000.0 and "parameters" in m.provenance
-    assert p.stat().st_size < 200_000
-
-
-def test_shipped_map_file_loads():
-    m = load_etp_maps(Path(__file__).parents[2] / "maps" / "etp" / "etp_maps.json")
-    assert m.kc_table.shape == (m.kc_speed_rpm.size, m.kc_pedal.size)
+@pytest.mark.parametrize("speed", [1000, 2000, 4000, 6000])
+def test_calibrated_heat_release_is_a_plausible_share_of_the_fuel_energy(speed):
+    assert 0.55 < cs.heat_release_over_fuel_energy(speed) < 1.0
