@@ -89,3 +89,38 @@ def add_parser(sub) -> None:
     s.add_argument("--skip-bad", action="store_true", help="leave rejected recordings out instead of stopping")
     s.add_argument("--json", action="store_true", help="print the figures as one JSON object")
     s.set_defaults(func=cmd_identify)
+    s = etp.add_parser("bench", help="measure the wall time of identifying the full stand-in campaign")
+    s.add_argument("--repeats", type=int, default=3)
+    s.set_defaults(func=cmd_bench)
+
+
+def cmd_bench(args) -> int:
+    """Wall time of `til etp identify --report` on the full default campaign: synth once, identify
+    `repeats` times, median (the first run finds less of the files in the page cache)."""
+    import statistics
+    import tempfile
+
+    from rt_worker.benchmark import machine_info
+    from rt_worker.etp import pipeline, rig
+
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        paths = rig.synth_campaign(f"{tmp}/data", "mf4")
+        synth_s = time.perf_counter() - t0
+        walls = []
+        for i in range(args.repeats):
+            t0 = time.perf_counter()
+            result = pipeline.identify_directory(f"{tmp}/data")
+            pipeline.write_outputs(result, f"{tmp}/maps.json", f"{tmp}/report.png")
+            walls.append(time.perf_counter() - t0)
+            _say(f"  identify run {i + 1}/{args.repeats}: {walls[-1]:.2f} s")
+    figures = {
+        "etp_recordings": len(paths),
+        "etp_synth_s": round(synth_s, 2),
+        "etp_identify_wall_s_median": round(statistics.median(walls), 2),
+        "etp_identify_wall_s_runs": [round(w, 2) for w in walls],
+        "etp_held_out_nrmse_max": round(result.provenance["residuals"]["held_out"]["nrmse_max"], 4),
+        "machine": machine_info(),
+    }
+    print(json.dumps(figures, indent=2))
+    return 0

@@ -71,5 +71,5 @@ def plot_report(result, path) -> None:
         flat[4].axis("off")
     fig.suptitle("ETP identification: measured vs map-based reconstruction at points not used for the maps")
     fig.tight_layout()
-    fig.savefig(path, dpi=110, format="png")
+    fig.savefig(path, dpi=80, format="png")
     plt.close(fig)
