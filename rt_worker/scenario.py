@@ -14,6 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from rt_worker.cycles import CycleError, DriveCycle, load_cycle
 from rt_worker.model import side
 from rt_worker.params import MAPS_DIR
+from rt_worker.safety import Limit
 
 SCENARIO_DIR = MAPS_DIR / "scenarios"
 SELECTOR = {"P": 0.0, "R": 1.0, "N": 2.0, "D": 3.0}
@@ -107,6 +108,7 @@ class Scenario(Strict):
     duration_s: float | None = Field(default=None, gt=0.0, le=36000.0)
     initial: Initial = Field(default_factory=Initial)
     recording: Recording = Field(default_factory=Recording)
+    limits: list[Limit] = Field(default_factory=list, description="added to maps/safety/limits.yaml")
 
     @model_validator(mode="after")
     def _program(self):

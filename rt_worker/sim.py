@@ -16,6 +16,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
+from rt_worker import safety
 from rt_worker.analysis.cycle_validity import check_trace
 from rt_worker.bench import gearbox as gb
 from rt_worker.bench import interface as bi
@@ -57,7 +58,8 @@ def make_buffers() -> Buffers:
 
 
 @njit(cache=True, inline="always")
-def record(row, t, mp, ms, bp, ps, b):
+def record_model(row, t, ms, b):
+    """The trace channels the model side knows (its own state, the measurements, the setpoints)."""
     o = ms.out
     w = ms.wheels
     v = ms.body[vehicle.V_SPEED]
@@ -76,22 +78,10 @@ def record(row, t, mp, ms, bp, ps, b):
     row[CH.engine_torque_mean_nm] = o[side.O_TMEAN]
     row[CH.torque_cut_nm] = o[side.O_CUT]
     row[CH.input_torque_setpoint_nm] = o[side.O_TSET]
-    row[CH.input_torque_airgap_nm] = ps.x[plant.X_T_AIRGAP]
     row[CH.input_shaft_torque_nm] = b.meas[bi.M_IN_TORQUE]
-    row[CH.crank_angle_rad] = ps.x[plant.X_THETA]
     for j in range(bi.N_KC_MAX):
         row[CH.combustion_mod_1_nm + j] = b.setp[bi.SP_IN_KC + j]
-    row[CH.turbine_speed_rpm] = ps.q[gb.Q_T] * 30.0 / np.pi
-    row[CH.gear] = ps.tcu[tcu.S_GEAR]
     row[CH.gear_request] = o[side.O_GEAR_REQ]
-    row[CH.shift_phase] = ps.tcu[tcu.S_PHASE]
-    row[CH.lockup_state] = ps.tcu[tcu.S_LOCKUP_STATE]
-    row[CH.torque_reduction_request] = ps.tcu[tcu.S_REQ]
-    cap = 0.0
-    for e in range(gb.E_REVERSE, gb.N_ELEMENTS):
-        cap += ps.cap[e]
-    row[CH.oncoming_capacity_nm] = cap
-    row[CH.output_speed_rad_s] = ps.q[gb.Q_C]
     row[CH.halfshaft_torque_left_nm] = b.meas[bi.M_OUT_TORQUE_L]
     row[CH.halfshaft_torque_right_nm] = b.meas[bi.M_OUT_TORQUE_R]
     row[CH.output_dyno_speed_left_rad_s] = b.meas[bi.M_OUT_SPEED_L]
@@ -106,6 +96,29 @@ def record(row, t, mp, ms, bp, ps, b):
     row[CH.tire_mode_right] = w[1, vehicle.W_MODE]
     row[CH.brake_torque_left_nm] = w[0, vehicle.W_TBRAKE]
     row[CH.misfire_cylinder] = ms.misc[side.M_MISFIRE]
+
+
+# the trace channels only the bench knows: a remote bench sends them back with its measurements
+BENCH_CHANNELS = np.array([CH.input_torque_airgap_nm, CH.crank_angle_rad, CH.turbine_speed_rpm, CH.gear,
+                           CH.shift_phase, CH.lockup_state, CH.torque_reduction_request, CH.oncoming_capacity_nm,
+                           CH.output_speed_rad_s], dtype=np.int64)
+
+
+@njit(cache=True, inline="always")
+def record_bench(row, ps):
+    """The BENCH_CHANNELS of the trace row, from the simulated plant's state."""
+    row[CH.input_torque_airgap_nm] = ps.x[plant.X_T_AIRGAP]
+    row[CH.crank_angle_rad] = ps.x[plant.X_THETA]
+    row[CH.turbine_speed_rpm] = ps.q[gb.Q_T] * 30.0 / np.pi
+    row[CH.gear] = ps.tcu[tcu.S_GEAR]
+    row[CH.shift_phase] = ps.tcu[tcu.S_PHASE]
+    row[CH.lockup_state] = ps.tcu[tcu.S_LOCKUP_STATE]
+    row[CH.torque_reduction_request] = ps.tcu[tcu.S_REQ]
+    cap = 0.0
+    for e in range(gb.E_REVERSE, gb.N_ELEMENTS):
+        cap += ps.cap[e]
+    row[CH.oncoming_capacity_nm] = cap
+    row[CH.output_speed_rad_s] = ps.q[gb.Q_C]
 
 
 @njit(cache=True, inline="always")
@@ -142,24 +155,43 @@ def accumulate(acc, row, dt):
             acc[A_NONFINITE] = 1.0
 
 
+@njit(cache=True, inline="always")
+def model_half(mp, ms, prog, sp, st, tick, b):
+    """First half of a tick: the model side reads the measurements and writes setpoints and ECU CAN
+    signals; a running safe stop overrides the setpoints."""
+    side.step(mp, ms, prog, tick * DT, b.meas, b.ecu_rx, b.setp, b.ecu_tx, DT)
+    safety.override(sp, st, b.setp, DT)
+
+
+@njit(cache=True, inline="always")
+def finish_half(ms, sp, st, b, tick, row):
+    """Last half of a tick, once the bench has answered (BENCH_CHANNELS of row filled): the model's trace
+    channels, the summary accumulators, the limit check."""
+    record_model(row, (tick + 1) * DT, ms, b)
+    accumulate(b.acc, row, DT)
+    safety.check(sp, st, row)
+
+
 @njit(cache=True)
-def run_ticks(mp, ms, prog, bp, ps, can_e, can_t, b, tick0, n, decim, trace, row0, row):
-    """Advance n ticks from tick0; every `decim`-th tick goes into trace[row0 + k]. Returns rows written."""
+def run_ticks(mp, ms, prog, bp, ps, sp, st, can_e, can_t, b, tick0, n, decim, trace, row0, row):
+    """Advance up to n ticks from tick0; every `decim`-th tick goes into trace[row0 + k]. Stops early once a
+    safe stop has brought the bench to rest. Returns (ticks run, rows written)."""
     rows = 0
     for i in range(n):
         tick = tick0 + i
-        t = tick * DT
-        side.step(mp, ms, prog, t, b.meas, b.ecu_rx, b.setp, b.ecu_tx, DT)
+        model_half(mp, ms, prog, sp, st, tick, b)
         can_link.can_link_step_spec(tick, b.ecu_tx, b.tcu_rx, can_e)
         plant.step(bp, ps, b.setp, b.tcu_rx, b.meas, b.tcu_tx, DT)
         can_link.can_link_step_spec(tick, b.tcu_tx, b.ecu_rx, can_t)
-        record(row, t + DT, mp, ms, bp, ps, b)
-        accumulate(b.acc, row, DT)
+        record_bench(row, ps)
+        finish_half(ms, sp, st, b, tick, row)
         if tick % decim == 0 and row0 + rows < trace.shape[0]:
             for c in range(row.shape[0]):
                 trace[row0 + rows, c] = row[c]
             rows += 1
-    return rows
+        if st.s[safety.S_DONE] != 0.0:
+            return i + 1, rows
+    return n, rows
 
 
 @dataclass
@@ -186,6 +218,9 @@ class Simulation:
         rate = record_rate_hz or sc.recording.rate_hz
         self.decim = max(1, int(round(1.0 / (rate * DT))))
         self.can_e, self.can_t = can_link.load_can_link(DBC, dt_s=DT)
+        self.safety_config = safety.load_config(extra=sc.limits)
+        self.safety = safety.compile_limits(self.safety_config, DT)
+        self.safety_state = safety.make_state(len(self.safety_config.limits))
         self.ms = side.make_state()
         self.ps = plant.make_state()
         self.buf = make_buffers()
@@ -228,9 +263,13 @@ class Simulation:
 
     def advance(self, n: int) -> None:
         n = min(n, self.n_ticks - self.tick)
-        self.rows += run_ticks(self.params.model, self.ms, self.prog, self.params.bench, self.ps, self.can_e,
-                               self.can_t, self.buf, self.tick, n, self.decim, self.trace, self.rows, self.row)
-        self.tick += n
+        ran, rows = run_ticks(self.params.model, self.ms, self.prog, self.params.bench, self.ps, self.safety,
+                              self.safety_state, self.can_e, self.can_t, self.buf, self.tick, n, self.decim,
+                              self.trace, self.rows, self.row)
+        self.rows += rows
+        self.tick += ran
+        if self.safety_state.s[safety.S_DONE]:
+            self.n_ticks = self.tick  # stopped safely: the run ends here
 
     def run(self, progress=None, chunk_s: float = 20.0) -> SimResult:
         t0 = time.perf_counter()
@@ -280,7 +319,15 @@ class Simulation:
             "max_accel_mps2": float(acc[A_MAX_ACCEL]),
             "nonfinite": bool(acc[A_NONFINITE]),
             "final_gear": int(self.ps.tcu[tcu.S_GEAR]),
+            "safety": self.safety_report(),
         }
+
+    def safety_report(self) -> dict:
+        st = self.safety_state
+        trips = [{"channel": lim.channel, "level": lim.level, "low": lim.low, "high": lim.high}
+                 for lim, t in zip(self.safety_config.limits, st.tripped, strict=True) if t]
+        stop = safety.REASONS[int(st.s[safety.S_REASON])] if st.s[safety.S_ACTIVE] else None
+        return {"safe_stop": stop, "at_rest": bool(st.s[safety.S_DONE]), "trips": trips}
 
 
 def simulate(sc: Scenario, **kw) -> SimResult:
