@@ -9,6 +9,7 @@ import sys
 from rt_worker.cycles import CycleError
 from rt_worker.etp import commands as etp_commands
 from rt_worker.params import ParamError
+from rt_worker.worker import commands as worker_commands
 
 EXIT_BAD_INPUT = 2
 
@@ -84,6 +85,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_bench)
     etp_commands.add_parser(sub)
+    worker_commands.add_parser(sub)
     return p
 
 

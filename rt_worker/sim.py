@@ -77,7 +77,7 @@ def record_model(row, t, ms, b):
     row[CH.engine_speed_rpm] = b.meas[bi.M_IN_SPEED] * 30.0 / np.pi
     row[CH.engine_torque_mean_nm] = o[side.O_TMEAN]
     row[CH.torque_cut_nm] = o[side.O_CUT]
-    row[CH.input_torque_setpoint_nm] = o[side.O_TSET]
+    row[CH.input_torque_setpoint_nm] = b.setp[bi.SP_IN_TORQUE_MEAN_NM]  # as sent (a safe stop overrides)
     row[CH.input_shaft_torque_nm] = b.meas[bi.M_IN_TORQUE]
     for j in range(bi.N_KC_MAX):
         row[CH.combustion_mod_1_nm + j] = b.setp[bi.SP_IN_KC + j]
@@ -284,9 +284,6 @@ class Simulation:
 
     def summary(self, wall_s: float) -> dict:
         acc = self.buf.acc
-        x = self.ps.x
-        e_stored = plant.stored_energy(self.params.bench, self.ps) - self.e0
-        imbalance = x[plant.X_E_AIRGAP] - x[plant.X_E_OUT] - x[plant.X_E_LOSS] - e_stored
         tr = as_records(self.trace[: self.rows])
         cyc = None
         if self.cycle is not None:
@@ -309,10 +306,7 @@ class Simulation:
             "gears_used": gears_seen,
             "cycle": cyc,
             "max_slip": {"left": float(acc[A_MAX_SLIP_L]), "right": float(acc[A_MAX_SLIP_R])},
-            "energy_balance_error": float(imbalance / max(x[plant.X_E_ABS_IN], 1e-9)),
-            "energy_j": {"input_airgap": float(x[plant.X_E_AIRGAP]), "input_shaft": float(x[plant.X_E_IN_SHAFT]),
-                         "output_dynos": float(x[plant.X_E_OUT]), "losses": float(x[plant.X_E_LOSS]),
-                         "stored_change": float(e_stored)},
+            **self.energy_report(),
             "idle": {"stops": int(acc[A_STOPS]),
                      "min_rpm": float(acc[A_IDLE_MIN_RPM]) if acc[A_STOPS] else None,
                      "max_rpm": float(acc[A_IDLE_MAX_RPM]) if acc[A_STOPS] else None},
@@ -321,6 +315,16 @@ class Simulation:
             "final_gear": int(self.ps.tcu[tcu.S_GEAR]),
             "safety": self.safety_report(),
         }
+
+    def energy_report(self) -> dict:
+        """The plant's energy bookkeeping (only where the plant runs: a remote bench sends its own)."""
+        x = self.ps.x
+        e_stored = plant.stored_energy(self.params.bench, self.ps) - self.e0
+        imbalance = x[plant.X_E_AIRGAP] - x[plant.X_E_OUT] - x[plant.X_E_LOSS] - e_stored
+        return {"energy_balance_error": float(imbalance / max(x[plant.X_E_ABS_IN], 1e-9)),
+                "energy_j": {"input_airgap": float(x[plant.X_E_AIRGAP]), "input_shaft": float(x[plant.X_E_IN_SHAFT]),
+                             "output_dynos": float(x[plant.X_E_OUT]), "losses": float(x[plant.X_E_LOSS]),
+                             "stored_change": float(e_stored)}}
 
     def safety_report(self) -> dict:
         st = self.safety_state

@@ -94,7 +94,10 @@ M_MISFIRE = 3
 M_PULSE_ON = 4
 M_FORCED_GEAR = 5
 M_SHAFT_MEAN = 6
-N_MISC = 7
+M_MU_L_SET = 7      # live overrides of the schedules (the operator's `set` during a run); NaN = follow it
+M_MU_R_SET = 8
+M_GRADE_SET = 9     # [%]
+N_MISC = 10
 
 O_PEDAL, O_BRAKE, O_SELECTOR, O_MU_L, O_MU_R, O_GRADE, O_TMEAN, O_CUT, O_TSET, O_GEAR_REQ, O_VREF = range(11)
 N_OUT = 11
@@ -103,8 +106,13 @@ N_OUT = 11
 def make_state() -> ModelState:
     return ModelState(np.zeros(engine.N_STATE), np.zeros(ecu.N_STATE), np.zeros(driver.N_STATE),
                       np.zeros(vehicle.N_BODY_STATE), np.zeros((vehicle.N_WHEELS, vehicle.N_WHEEL_STATE)),
-                      np.zeros((vehicle.N_WHEELS, 2)), np.zeros(FIRING_BUFFER), np.zeros(N_MISC),
-                      np.zeros(N_OUT))
+                      np.zeros((vehicle.N_WHEELS, 2)), np.zeros(FIRING_BUFFER), _misc(), np.zeros(N_OUT))
+
+
+def _misc() -> np.ndarray:
+    m = np.zeros(N_MISC)
+    m[[M_MU_L_SET, M_MU_R_SET, M_GRADE_SET]] = np.nan
+    return m
 
 
 @njit(cache=True, inline="always")
@@ -152,6 +160,9 @@ def initial_state(mp, ms, prog, v0, w_engine, gear):
     ms.firing[:] = 0.0
     ms.misc[:] = 0.0
     ms.misc[M_PULSE_ON] = 1.0
+    ms.misc[M_MU_L_SET] = np.nan
+    ms.misc[M_MU_R_SET] = np.nan
+    ms.misc[M_GRADE_SET] = np.nan
     vehicle.initial_state(mp.vehicle, ms.body, ms.wheels, ms.brakes, v0)
 
 
@@ -178,6 +189,12 @@ def step(mp, ms, prog, t, meas, rx, setp, tx, dt):
     mu_l = schedule_value(prog.mu_l_x, prog.mu_l_y, at, 1.0)
     mu_r = schedule_value(prog.mu_r_x, prog.mu_r_y, at, 1.0)
     grade = schedule_value(prog.grade_x, prog.grade_y, at, 0.0) / 100.0
+    if misc[M_MU_L_SET] == misc[M_MU_L_SET]:
+        mu_l = misc[M_MU_L_SET]
+    if misc[M_MU_R_SET] == misc[M_MU_R_SET]:
+        mu_r = misc[M_MU_R_SET]
+    if misc[M_GRADE_SET] == misc[M_GRADE_SET]:
+        grade = misc[M_GRADE_SET] / 100.0
     selector = step_value(prog.selector_t, prog.selector_v, t, 3.0)
     # driver
     if prog.closed_loop:

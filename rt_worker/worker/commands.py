@@ -1,0 +1,69 @@
+"""`til worker` and `til bench-server` (the parser and the commands)."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+
+def _addr(text: str) -> tuple[str, int]:
+    host, _, port = text.rpartition(":")
+    if not host or not port.isdigit():
+        raise ValueError(f"bench address must be HOST:PORT, got {text!r}")
+    return host, int(port)
+
+
+def cmd_worker(args) -> int:
+    from rt_worker.worker import process
+
+    if args.serve:
+        server = process.Server(args.command_address, args.trace_address, args.watchdog, args.can,
+                                _addr(args.bench_address) if args.bench_address else None)
+        print(f"til worker: commands on {server.commands.address}, trace on {args.trace_address}", file=sys.stderr,
+              flush=True)
+        server.serve_forever()
+        return 0
+    if not args.scenario:
+        raise ValueError("til worker: give --scenario NAME_OR_FILE (or --serve to take commands from a backend)")
+    summary = process.run_standalone(args.scenario, args.clock, args.duration, args.bench, args.can,
+                                     _addr(args.bench_address) if args.bench_address else None)
+    if args.json:
+        print(json.dumps(summary, indent=2, default=float))
+    else:
+        t = summary["timing"]
+        print(f"{summary['scenario']}: {summary['state']} after {summary['sim_time_s']:.1f} s "
+              f"({summary['clock']} clock, {summary['bench']} bench); last event: {summary['events'][-1]['reason']}")
+        if summary["clock"] == "realtime":
+            print(f"  lateness p50 {t['p50_us']:.0f} us, p99 {t['p99_us']:.0f} us, p99.9 {t['p999_us']:.0f} us, "
+                  f"max {t['max_us']:.0f} us, overruns {t['overruns']} of {t['ticks']} ticks")
+        print(f"  CAN: ECU {summary['can']['ecu']}, TCU {summary['can']['tcu']}")
+    return 0 if summary["state"] == "finished" else 1
+
+
+def cmd_bench_server(args) -> int:
+    from rt_worker.worker import udp_bench
+
+    host, port = _addr(args.address)
+    return udp_bench.main(host, port, args.drop_after_ticks)
+
+
+def add_parser(sub) -> None:
+    s = sub.add_parser("worker", help="the real-time worker: one scenario standalone, or --serve a backend")
+    s.add_argument("--scenario", help="library name or scenario YAML file (standalone)")
+    s.add_argument("--clock", choices=("realtime", "batch"), default="realtime")
+    s.add_argument("--duration", type=float, help="simulated seconds (default: the scenario's)")
+    s.add_argument("--bench", choices=("inprocess", "udp"), default="inprocess")
+    s.add_argument("--bench-address", help="HOST:PORT of `til bench-server` (default 127.0.0.1:47600)")
+    s.add_argument("--can", help="CAN bus for ECU<->TCU, python-can interface[:channel] (default: virtual "
+                                 "in-process; udp_multicast with --bench udp; socketcan:can0 for a real TCU)")
+    s.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    s.add_argument("--serve", action="store_true", help="take commands from a backend over ZeroMQ")
+    s.add_argument("--command-address", default="tcp://127.0.0.1:5555")
+    s.add_argument("--trace-address", default="tcp://127.0.0.1:5556")
+    s.add_argument("--watchdog", type=float, default=0.5, help="safe stop after this many seconds without a "
+                                                               "message from the backend during a run")
+    s.set_defaults(func=cmd_worker)
+    s = sub.add_parser("bench-server", help="the SimulatedBench behind a UDP link (and the TCU's CAN node)")
+    s.add_argument("--address", default="127.0.0.1:47600", help="HOST:PORT to listen on")
+    s.add_argument("--drop-after-ticks", type=int, help="fault injection: stop answering after N ticks of a run")
+    s.set_defaults(func=cmd_bench_server)

@@ -1,0 +1,247 @@
+"""One run of the RT worker: the state machine, the tick loop and its I/O (DESIGN 1, 6).
+
+States: idle -> ready -> running -> stopping -> finished | aborted | faulted. Every transition is an event
+with a reason. Every way out of running goes through stopping, where the safe stop (rt_worker/safety.py,
+inside the tick) ramps the input torque to zero and brings the output dynos to rest; the run's end state
+says why: finished (end of scenario, operator stop), aborted (e-stop, alarm or shutdown limit, watchdog),
+faulted (the bench link failed, or an error in the loop).
+
+The loop per tick, in Python around the numba halves (worker/ticks.py): [pace] -> commands -> watchdog ->
+model half -> ECU CAN frames -> bench (in-process plant, or UDP) -> TCU CAN frames -> finish half -> trace
+ring, block publish, events. The `batch` clock is the same loop without pacing.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from rt_worker import safety, sim
+from rt_worker.signals import N_CHANNELS, NAMES
+from rt_worker.worker import ticks
+from rt_worker.worker.can_bus import BusConfig, CanNode
+from rt_worker.worker.clock import PERIOD_NS, Lateness, RealtimeSetup, busy_wait_until
+
+STATES = ("idle", "ready", "running", "stopping", "finished", "aborted", "faulted")
+ALLOWED = {
+    "idle": {"ready", "faulted"},
+    "ready": {"running", "idle", "ready", "faulted"},
+    "running": {"stopping", "faulted"},
+    "stopping": {"finished", "aborted", "faulted"},
+    "finished": {"ready", "idle"},
+    "aborted": {"ready", "idle"},
+    "faulted": {"ready", "idle"},
+}
+END_STATE = {safety.R_END: "finished", safety.R_STOP: "finished", safety.R_ESTOP: "aborted",
+             safety.R_ALARM: "aborted", safety.R_SHUTDOWN: "aborted", safety.R_WATCHDOG: "aborted",
+             safety.R_FAULT: "faulted"}
+BLOCK_TICKS = 100          # trace rows per published block (25 ms at 4 kHz)
+TEARDOWN_LIMIT_S = 30.0    # a safe stop that has not reached rest by then is a fault
+
+
+class StateMachine:
+    def __init__(self, on_event: Callable[[dict], None] | None = None):
+        self.state = "idle"
+        self.events: list[dict] = []
+        self.on_event = on_event
+
+    def to(self, new: str, reason: str, sim_time_s: float | None = None) -> dict:
+        if new not in ALLOWED[self.state]:
+            raise RuntimeError(f"cannot go from {self.state} to {new} ({reason})")
+        ev = {"type": "state", "seq": len(self.events), "from": self.state, "to": new, "reason": reason,
+              "wall_time": time.time(), "sim_time_s": sim_time_s}
+        self.state = new
+        self.events.append(ev)
+        if self.on_event:
+            self.on_event(ev)
+        return ev
+
+
+class WorkerRun:
+    """A loaded scenario, ready to run on a clock against a bench."""
+
+    def __init__(self, sc, clock: str = "realtime", bench: str = "inprocess", duration_s: float | None = None,
+                 can: BusConfig | None = None, bench_address=None, publisher=None, machine: StateMachine | None = None,
+                 watchdog_s: float | None = None, udp_timeout_s: float | None = None, max_lost: int = 8):
+        if clock not in ("realtime", "batch"):
+            raise ValueError(f"clock must be realtime or batch, got {clock!r}")
+        if bench not in ("inprocess", "udp"):
+            raise ValueError(f"bench must be inprocess or udp, got {bench!r}")
+        self.clock, self.bench_kind = clock, bench
+        self.sm = machine or StateMachine()
+        self._ev0 = len(self.sm.events)
+        self.publisher = publisher
+        self.watchdog_s = watchdog_s
+        self.s = sim.Simulation(sc, duration_s=duration_s)
+        self.can_config = can or BusConfig("virtual", f"til-{id(self)}")
+        self.ecu = CanNode("ECU", self.can_config)
+        self.tcu = None
+        self.udp = None
+        self.bench_report: dict = {}
+        if bench == "inprocess":
+            self.tcu = CanNode("TCU", self.can_config)
+        else:
+            from rt_worker.worker.udp_bench import DEFAULT_ADDRESS, UdpBench
+
+            timeout = udp_timeout_s if udp_timeout_s is not None else (200e-6 if clock == "realtime" else 0.05)
+            self.udp = UdpBench(bench_address or DEFAULT_ADDRESS, timeout, max_lost)
+            self.udp.init(sc, duration_s, self.can_config)
+        self.ring = np.zeros((BLOCK_TICKS, N_CHANNELS))
+        self.lateness = Lateness()
+        self._reported: set[int] = set()
+        self.fault: str | None = None
+        self.setup_notes: list[str] = []
+        self.wall_s = 0.0
+        self._warm()
+        self.sm.to("ready", f"scenario '{sc.name}' loaded, {clock} clock, {bench} bench")
+
+    def _warm(self) -> None:
+        """Compile (or load from the cache) the tick functions on scratch copies, so tick 0 is on time."""
+        s = self.s
+        import copy
+
+        ms, ps, b, st = (copy.deepcopy(x) for x in (s.ms, s.ps, s.buf, s.safety_state))
+        row = np.zeros_like(s.row)
+        ticks.tick_model(s.params.model, ms, s.prog, s.safety, st, 0, b)
+        ticks.tick_bench_and_finish(s.params.bench, ps, ms, s.safety, st, b, 0, row, self.ring, 0)
+        ticks.tick_finish(ms, s.safety, st, b, 0, row, self.ring, 0)
+
+    # commands from the backend (any thread-free caller between ticks)
+    def request_stop(self, reason_code: int) -> None:
+        safety.begin(self.s.safety_state, reason_code)
+
+    def set_value(self, name: str, value: float) -> None:
+        from rt_worker.model import side
+
+        slots = {"grade_pct": side.M_GRADE_SET, "mu_left": side.M_MU_L_SET, "mu_right": side.M_MU_R_SET}
+        if name not in slots:
+            raise ValueError(f"set: unknown schedule value '{name}' (known: {', '.join(slots)})")
+        self.s.ms.misc[slots[name]] = value
+
+    def _emit(self, ev: dict) -> None:
+        if self.publisher is not None:
+            self.publisher.publish_event(ev)
+
+    def _report_trips(self, tick: int) -> None:
+        st = self.s.safety_state
+        for k, lim in enumerate(self.s.safety_config.limits):
+            if st.tripped[k] and k not in self._reported:
+                self._reported.add(k)
+                self._emit({"type": "alarm", "level": lim.level, "channel": lim.channel, "low": lim.low,
+                            "high": lim.high, "sim_time_s": (tick + 1) * sim.DT,
+                            "value": float(self.s.row[NAMES.index(lim.channel)])})
+
+    def run(self, poll: Callable[[], None] | None = None, heartbeat: Callable[[], float] | None = None) -> dict:
+        """Run to the end (or a stop). poll(): called every tick to handle commands; heartbeat(): monotonic
+        time of the backend's last message, for the watchdog."""
+        if self.sm.state != "ready":
+            raise RuntimeError(f"run: state is {self.sm.state}, not ready")
+        self.sm.to("running", "start")
+        rt = RealtimeSetup() if self.clock == "realtime" else None
+        t0 = time.perf_counter()
+        try:
+            if rt:
+                with rt:
+                    self.setup_notes = rt.notes
+                    self._loop(poll, heartbeat)
+            else:
+                self._loop(poll, heartbeat)
+        except Exception as e:  # noqa: BLE001 - any error in the loop is a fault with a safe end
+            self.fault = f"{e.__class__.__name__}: {e}"
+            if self.sm.state == "running":
+                self.sm.to("stopping", f"error in the loop: {self.fault}", self.s.tick * sim.DT)
+            self.sm.to("faulted", self.fault, self.s.tick * sim.DT)
+        self.wall_s = time.perf_counter() - t0
+        if self.udp is not None:
+            self.bench_report = self.udp.end()
+        return self.summary()
+
+    def _loop(self, poll, heartbeat) -> None:
+        s = self.s
+        mp, bp, prog, sp, st = s.params.model, s.params.bench, s.prog, s.safety, s.safety_state
+        ms, ps, b, row, ring = s.ms, s.ps, s.buf, s.row, self.ring
+        ecu, tcu, udp, pub, lat = self.ecu, self.tcu, self.udp, self.publisher, self.lateness
+        realtime = self.clock == "realtime"
+        n_end = s.n_ticks
+        limit_ticks = n_end + int(TEARDOWN_LIMIT_S / sim.DT)
+        decim = s.decim
+        watchdog_ns = None if self.watchdog_s is None or heartbeat is None else int(self.watchdog_s * 1e9)
+        ss = st.s
+        tick = 0
+        next_ns = time.perf_counter_ns()
+        while True:
+            if realtime:
+                lat.add(busy_wait_until(next_ns) - next_ns)
+                next_ns += PERIOD_NS
+            if poll is not None:
+                poll()
+            if watchdog_ns is not None and ss[safety.S_ACTIVE] == 0.0 and \
+                    (time.monotonic() - heartbeat()) * 1e9 > watchdog_ns:
+                safety.begin(st, safety.R_WATCHDOG)
+            if tick == n_end and ss[safety.S_ACTIVE] == 0.0:
+                safety.begin(st, safety.R_END)
+            ticks.tick_model(mp, ms, prog, sp, st, tick, b)
+            ecu.send_due(tick, b.ecu_tx)
+            k = tick % BLOCK_TICKS
+            if udp is None:
+                tcu.receive_into(b.tcu_rx)
+                ticks.tick_bench_and_finish(bp, ps, ms, sp, st, b, tick, row, ring, k)
+                tcu.send_due(tick, b.tcu_tx)
+            else:
+                udp.exchange(tick, b.setp, b.meas, row)
+                ticks.tick_finish(ms, sp, st, b, tick, row, ring, k)
+                if udp.link_failed and ss[safety.S_REASON] != safety.R_FAULT:
+                    self.fault = f"bench link: {udp.stats['consecutive_lost']} replies lost in a row"
+                    ss[safety.S_ACTIVE] = 0.0  # a fault overrides any stop already running
+                    safety.begin(st, safety.R_FAULT)
+            ecu.receive_into(b.ecu_rx)
+            if tick % decim == 0 and s.rows < s.trace.shape[0]:
+                s.trace[s.rows] = row
+                s.rows += 1
+            if k == BLOCK_TICKS - 1 and pub is not None:
+                pub.publish_block(ring)
+            if ss[safety.S_NEW_TRIPS] != 0.0:
+                self._report_trips(tick)
+            tick += 1
+            s.tick = tick
+            if ss[safety.S_ACTIVE] != 0.0 and self.sm.state == "running":
+                self.sm.to("stopping", safety.REASONS[int(ss[safety.S_REASON])], tick * sim.DT)
+            if ss[safety.S_DONE] != 0.0 or (udp is not None and udp.link_failed and tick > n_end):
+                break
+            if tick >= limit_ticks:
+                raise RuntimeError(f"safe stop did not reach rest within {TEARDOWN_LIMIT_S} s")
+        if pub is not None and (tick % BLOCK_TICKS):
+            pub.publish_block(ring[: tick % BLOCK_TICKS])
+        reason = int(ss[safety.S_REASON])
+        end = END_STATE[reason]
+        why = self.fault if reason == safety.R_FAULT and self.fault else safety.REASONS[reason]
+        self.sm.to(end, f"{why}; at rest", tick * sim.DT)
+
+    def summary(self) -> dict:
+        s = self.s
+        out = s.summary(self.wall_s)
+        if self.udp is not None:
+            out.update({k: self.bench_report.get(k) for k in ("energy_balance_error", "energy_j", "final_gear")})
+        out["state"] = self.sm.state
+        out["clock"] = self.clock
+        out["bench"] = self.bench_kind
+        out["events"] = self.sm.events[self._ev0:]
+        out["timing"] = self.lateness.summary() if self.clock == "realtime" else {"ticks": s.tick}
+        out["realtime_setup"] = self.setup_notes
+        can = {"ecu": self.ecu.stats, "tcu": self.tcu.stats if self.tcu else self.bench_report.get("can"),
+               "bus": str(self.can_config)}
+        out["can"] = can
+        if self.udp is not None:
+            out["bench_link"] = dict(self.udp.stats)
+        if self.publisher is not None:
+            out["ipc"] = self.publisher.stats
+        return out
+
+    def close(self) -> None:
+        for node in (self.ecu, self.tcu):
+            if node is not None:
+                node.close()
+        if self.udp is not None:
+            self.udp.close()

@@ -1,0 +1,50 @@
+"""The worker's numba entry points: the same tick halves as the batch loop (sim.run_ticks), cut where the
+worker does its Python I/O (the CAN bus between the model and the bench, the bench link itself).
+
+Order within a tick, as in sim.run_ticks: model half -> ECU frames to the TCU -> bench -> TCU frames to
+the ECU -> the model's trace channels, accumulators and limit check. With the in-process bench and the
+in-process TCU on a `virtual` bus that order and the cantools-exact CAN nodes make the worker's trace
+bit-identical to `til sim`.
+"""
+
+from __future__ import annotations
+
+from numba import njit
+
+from rt_worker import sim
+from rt_worker.bench import plant
+
+
+@njit(cache=True)
+def tick_model(mp, ms, prog, sp, st, tick, b):
+    sim.model_half(mp, ms, prog, sp, st, tick, b)
+
+
+@njit(cache=True)
+def tick_bench_and_finish(bp, ps, ms, sp, st, b, tick, row, ring, ring_row):
+    """In-process bench: plant step, then the rest of the tick; the row also goes to ring[ring_row]."""
+    plant.step(bp, ps, b.setp, b.tcu_rx, b.meas, b.tcu_tx, sim.DT)
+    sim.record_bench(row, ps)
+    sim.finish_half(ms, sp, st, b, tick, row)
+    for c in range(row.shape[0]):
+        ring[ring_row, c] = row[c]
+
+
+@njit(cache=True)
+def tick_finish(ms, sp, st, b, tick, row, ring, ring_row):
+    """Remote bench: its measurements are in b.meas and its BENCH_CHANNELS already in row."""
+    sim.finish_half(ms, sp, st, b, tick, row)
+    for c in range(row.shape[0]):
+        ring[ring_row, c] = row[c]
+
+
+@njit(cache=True)
+def bench_server_step(bp, ps, setp, tcu_rx, meas, tcu_tx, row, out, n_meas):
+    """The bench process's tick: plant step; out = measurements then the BENCH_CHANNELS of the row."""
+    plant.step(bp, ps, setp, tcu_rx, meas, tcu_tx, sim.DT)
+    sim.record_bench(row, ps)
+    for i in range(n_meas):
+        out[i] = meas[i]
+    chans = sim.BENCH_CHANNELS
+    for k in range(chans.shape[0]):
+        out[n_meas + k] = row[chans[k]]

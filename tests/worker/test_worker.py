@@ -1,0 +1,130 @@
+"""The RT worker: same traces on every clock and bench, the state machine, limits, e-stop (in-process)."""
+
+import numpy as np
+import pytest
+
+from rt_worker import safety, scenario, sim
+from rt_worker.signals import as_records
+from rt_worker.worker.runner import ALLOWED, STATES, StateMachine, WorkerRun
+
+SCENARIO = "shift-quality"   # tip-in / tip-out: shifts, torque cuts, CAN traffic both ways
+DURATION_S = 10.0
+
+
+def _worker(clock="batch", duration=DURATION_S, sc=None):
+    run = WorkerRun(sc or scenario.load(SCENARIO), clock, "inprocess", duration)
+    try:
+        summary = run.run()
+    finally:
+        run.close()
+    return run, summary
+
+
+@pytest.fixture(scope="module")
+def reference():
+    return sim.simulate(scenario.load(SCENARIO), duration_s=DURATION_S)
+
+
+@pytest.fixture(scope="module")
+def batch_run():
+    return _worker("batch")
+
+
+def _rows(run, n):
+    return as_records(run.s.trace[:n])
+
+
+def test_batch_worker_is_bit_identical_to_til_sim(reference, batch_run):
+    run, summary = batch_run
+    ref = reference.trace
+    got = _rows(run, ref.size)
+    assert summary["shifts"] >= 2 and summary["can"]["ecu"]["received"] > 500     # real traffic both ways
+    for name in ref.dtype.names:
+        np.testing.assert_array_equal(got[name], ref[name], err_msg=name)
+    assert summary["state"] == "finished"
+    assert [e["to"] for e in summary["events"]] == ["ready", "running", "stopping", "finished"]
+
+
+def test_realtime_clock_gives_the_same_trace_as_batch(batch_run):
+    run, _ = batch_run
+    rt, summary = _worker("realtime", duration=2.0)
+    n = int(2.0 / (rt.s.decim * sim.DT))
+    for name in ("vehicle_speed_kmh", "engine_speed_rpm", "input_torque_setpoint_nm", "gear", "crank_angle_rad"):
+        np.testing.assert_array_equal(_rows(rt, n)[name], _rows(run, n)[name], err_msg=name)
+    t = summary["timing"]
+    assert t["ticks"] >= 8000 and t["p50_us"] is not None and t["max_us"] >= t["p50_us"]
+
+
+def test_state_machine_allows_only_the_documented_paths():
+    sm = StateMachine()
+    with pytest.raises(RuntimeError, match="idle to running"):
+        sm.to("running", "no scenario")
+    sm.to("ready", "load")
+    sm.to("running", "start")
+    for bad in ("finished", "aborted", "ready", "idle"):  # out of running only through stopping (or a fault)
+        with pytest.raises(RuntimeError):
+            sm.to(bad, "skip the teardown")
+    assert set(ALLOWED) == set(STATES)
+    assert all(e["reason"] for e in sm.events)
+
+
+def _with_limit(**limit):
+    sc = scenario.load(SCENARIO)
+    return sc.model_copy(update={"limits": [safety.Limit(**limit)]})
+
+
+def test_warning_is_an_event_and_the_run_goes_on():
+    run, summary = _worker(sc=_with_limit(channel="vehicle_speed_kmh", level="warning", high=10.0))
+    assert summary["state"] == "finished"
+    assert summary["safety"]["trips"] == [{"channel": "vehicle_speed_kmh", "level": "warning", "low": None,
+                                           "high": 10.0}]
+    assert summary["sim_time_s"] >= DURATION_S
+
+
+def test_alarm_ramps_the_torque_down_and_aborts():
+    run, summary = _worker(sc=_with_limit(channel="vehicle_speed_kmh", level="alarm", high=10.0))
+    assert summary["state"] == "aborted" and "alarm" in summary["events"][-2]["reason"]
+    tr = as_records(run.s.trace[: run.s.rows])
+    t_trip = summary["events"][-2]["sim_time_s"]
+    after = tr[tr["time_s"] > t_trip]
+    torque = after["input_torque_setpoint_nm"]
+    assert torque[0] > 5.0                                       # a ramp, not a cut
+    ramp = run.s.safety_config.ramp_nm_s
+    assert np.all(np.diff(torque) >= -ramp * np.diff(after["time_s"]) * 1.001 - 1e-9)  # never faster than the ramp
+    assert torque[-1] == 0.0 and after["output_dyno_speed_left_rad_s"][-1] < 0.5
+    decel = -np.diff(after["output_dyno_speed_left_rad_s"]) / np.diff(after["time_s"])
+    assert decel.max() < 1.2 * run.s.safety_config.decel_rad_s2  # bounded deceleration
+
+
+def test_shutdown_cuts_the_torque_at_once():
+    run, summary = _worker(sc=_with_limit(channel="vehicle_speed_kmh", level="shutdown", high=10.0))
+    assert summary["state"] == "aborted" and "shutdown" in summary["events"][-2]["reason"]
+    tr = as_records(run.s.trace[: run.s.rows])
+    after = tr[tr["time_s"] > summary["events"][-2]["sim_time_s"]]
+    assert np.all(after["input_torque_setpoint_nm"] == 0.0)
+
+
+def test_estop_takes_effect_on_the_tick_it_arrives():
+    sc = scenario.load(SCENARIO)
+    run = WorkerRun(sc, "batch", "inprocess", DURATION_S)
+    seen = {}
+    rows_at = []
+
+    def poll():
+        # the command "arrives" at tick 8000 (2 s): the backend's poll sees it before that tick's step
+        if run.s.tick == 8000:
+            run.request_stop(safety.R_ESTOP)
+            seen["tick"] = run.s.tick
+        if run.s.tick in (7999, 8000, 8001):
+            rows_at.append((run.s.tick, run.s.buf.setp[0]))
+
+    try:
+        summary = run.run(poll)
+    finally:
+        run.close()
+    assert summary["state"] == "aborted" and summary["events"][-2]["reason"] == "e-stop"
+    assert summary["events"][-2]["sim_time_s"] == pytest.approx((seen["tick"] + 1) * sim.DT)
+    # setp seen by poll() at the start of tick k is what tick k-1 sent: 7999's (and 8000's) step was normal,
+    # the tick of arrival (8000) already sent zero torque
+    got = dict(rows_at)
+    assert got[8000] > 5.0 and got[8001] == 0.0
