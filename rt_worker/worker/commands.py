@@ -26,7 +26,7 @@ def cmd_worker(args) -> int:
     if not args.scenario:
         raise ValueError("til worker: give --scenario NAME_OR_FILE (or --serve to take commands from a backend)")
     summary = process.run_standalone(args.scenario, args.clock, args.duration, args.bench, args.can,
-                                     _addr(args.bench_address) if args.bench_address else None)
+                                     _addr(args.bench_address) if args.bench_address else None, args.max_lost)
     if args.json:
         print(json.dumps(summary, indent=2, default=float))
     else:
@@ -47,6 +47,13 @@ def cmd_bench_server(args) -> int:
     return udp_bench.main(host, port, args.drop_after_ticks)
 
 
+def cmd_worker_bench(args) -> int:
+    from rt_worker.worker.benchmark import run_benchmark
+
+    print(json.dumps(run_benchmark(args.duration, args.baseline, args.max_lost), indent=2, default=float))
+    return 0
+
+
 def add_parser(sub) -> None:
     s = sub.add_parser("worker", help="the real-time worker: one scenario standalone, or --serve a backend")
     s.add_argument("--scenario", help="library name or scenario YAML file (standalone)")
@@ -60,6 +67,7 @@ def add_parser(sub) -> None:
     s.add_argument("--serve", action="store_true", help="take commands from a backend over ZeroMQ")
     s.add_argument("--command-address", default="tcp://127.0.0.1:5555")
     s.add_argument("--trace-address", default="tcp://127.0.0.1:5556")
+    s.add_argument("--max-lost", type=int, default=8, help="UDP bench replies lost in a row before a fault")
     s.add_argument("--watchdog", type=float, default=0.5, help="safe stop after this many seconds without a "
                                                                "message from the backend during a run")
     s.set_defaults(func=cmd_worker)
@@ -67,3 +75,8 @@ def add_parser(sub) -> None:
     s.add_argument("--address", default="127.0.0.1:47600", help="HOST:PORT to listen on")
     s.add_argument("--drop-after-ticks", type=int, help="fault injection: stop answering after N ticks of a run")
     s.set_defaults(func=cmd_bench_server)
+    s = sub.add_parser("worker-bench", help="lateness of 60 s real-time FTP-75 runs (in-process and UDP bench)")
+    s.add_argument("--duration", type=float, default=60.0, help="real-time seconds per run")
+    s.add_argument("--baseline", type=float, default=20.0, help="seconds of the no-work pacing baseline")
+    s.add_argument("--max-lost", type=int, default=4000, help="UDP replies lost in a row before a fault")
+    s.set_defaults(func=cmd_worker_bench)

@@ -18,10 +18,10 @@ from rt_worker.worker.runner import StateMachine, WorkerRun
 
 
 def run_standalone(scenario: str, clock: str, duration_s: float | None, bench: str, can: str | None,
-                   bench_address=None) -> dict:
+                   bench_address=None, max_lost: int = 8) -> dict:
     sc = scenario_mod.load(scenario)
     cfg = BusConfig.parse(can) if can else (BusConfig("udp_multicast") if bench == "udp" else None)
-    run = WorkerRun(sc, clock, bench, duration_s, can=cfg, bench_address=bench_address)
+    run = WorkerRun(sc, clock, bench, duration_s, can=cfg, bench_address=bench_address, max_lost=max_lost)
     try:
         return run.run()
     finally:

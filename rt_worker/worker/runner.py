@@ -80,21 +80,21 @@ class WorkerRun:
         self.tcu = None
         self.udp = None
         self.bench_report: dict = {}
+        self.ring = np.zeros((BLOCK_TICKS, N_CHANNELS))
+        self._warm()  # before the bench link starts: its server drops a run whose ticks do not come
         if bench == "inprocess":
             self.tcu = CanNode("TCU", self.can_config)
         else:
             from rt_worker.worker.udp_bench import DEFAULT_ADDRESS, UdpBench
 
-            timeout = udp_timeout_s if udp_timeout_s is not None else (200e-6 if clock == "realtime" else 0.05)
+            timeout = udp_timeout_s if udp_timeout_s is not None else (200e-6 if clock == "realtime" else 1.0)
             self.udp = UdpBench(bench_address or DEFAULT_ADDRESS, timeout, max_lost)
             self.udp.init(sc, duration_s, self.can_config)
-        self.ring = np.zeros((BLOCK_TICKS, N_CHANNELS))
         self.lateness = Lateness()
         self._reported: set[int] = set()
         self.fault: str | None = None
         self.setup_notes: list[str] = []
         self.wall_s = 0.0
-        self._warm()
         self.sm.to("ready", f"scenario '{sc.name}' loaded, {clock} clock, {bench} bench")
 
     def _warm(self) -> None:

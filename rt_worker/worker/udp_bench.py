@@ -15,6 +15,7 @@ LINK_TIMEOUT_S during a run and it drops the run (the drives' communication-loss
 
 from __future__ import annotations
 
+import copy
 import json
 import socket
 import struct
@@ -51,7 +52,8 @@ class UdpBench:
         self.reply = np.frombuffer(self.inb, dtype=np.float64, count=N_REPLY, offset=HEADER.size)
         self.setp_view = np.frombuffer(self.out, dtype=np.float64, offset=HEADER.size)
         self.seq = 0
-        self.stats = {"sent": 0, "received": 0, "lost": 0, "late": 0, "consecutive_lost": 0, "max_consecutive_lost": 0}
+        self.stats = {"sent": 0, "received": 0, "lost": 0, "late": 0, "consecutive_lost": 0, "max_consecutive_lost": 0,
+                      "last_ok_tick": -1}
 
     def _control(self, msg: dict, timeout_s: float = 10.0) -> dict:
         self.sock.settimeout(timeout_s)
@@ -68,9 +70,10 @@ class UdpBench:
             self.sock.setblocking(False)
 
     def init(self, sc, duration_s: float | None, can: BusConfig) -> dict:
+        # generous: on a cold numba cache the server compiles its step before it answers
         reply = self._control({"op": "init", "scenario": sc.model_dump(mode="json"), "duration_s": duration_s,
                                "can": f"{can.interface}:{can.channel}" if can.channel else can.interface,
-                               "can_options": can.options})
+                               "can_options": can.options}, timeout_s=300.0)
         if reply.get("op") != "ready":
             raise RuntimeError(f"bench server refused the run: {reply.get('error', reply)}")
         return reply
@@ -113,6 +116,7 @@ class UdpBench:
                 continue
             st["received"] += 1
             st["consecutive_lost"] = 0
+            st["last_ok_tick"] = tick
             meas[:] = self.reply[: bi.N_MEASUREMENTS]
             row[sim.BENCH_CHANNELS] = self.reply[bi.N_MEASUREMENTS:]
             return True
@@ -153,8 +157,15 @@ class BenchServer:
         self.out = bytearray(HEADER.size + 8 * N_REPLY)
         self.out_view = np.frombuffer(self.out, dtype=np.float64, offset=HEADER.size)
         self.setp = np.zeros(bi.N_SETPOINTS)
+        self._warm(s)
         self.log(f"bench-server: run '{sc.name}' ready, TCU on CAN {msg.get('can')}")
         return {"op": "ready", "n_reply": N_REPLY}
+
+    def _warm(self, s) -> None:
+        """Compile (or load) the step on scratch copies so that the first tick answers in time."""
+        b, ps = copy.deepcopy(s.buf), copy.deepcopy(s.ps)
+        bench_server_step(s.params.bench, ps, self.setp, b.tcu_rx, b.meas, b.tcu_tx, self.row.copy(),
+                          self.out_view.copy(), bi.N_MEASUREMENTS)
 
     def _drop(self):
         if self.tcu is not None:

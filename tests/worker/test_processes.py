@@ -1,0 +1,221 @@
+"""The worker across processes: the UDP bench server, killing it or losing its packets, the backend's
+watchdog, e-stop and bad commands over ZeroMQ. Real sockets, real subprocesses."""
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from rt_worker import safety, scenario, sim
+from rt_worker.signals import as_records
+from rt_worker.worker.can_bus import BusConfig
+from rt_worker.worker.ipc import WorkerClient
+from rt_worker.worker.runner import WorkerRun
+
+SCENARIO = "shift-quality"
+TIL = [sys.executable, "-m", "rt_worker.cli"]
+
+
+def _port(kind=socket.SOCK_DGRAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _bench_server(port, *extra):
+    p = subprocess.Popen([*TIL, "bench-server", "--address", f"127.0.0.1:{port}", *extra],
+                         stderr=subprocess.PIPE, text=True)
+    line = p.stderr.readline()
+    assert "listening" in line, line
+    return p
+
+
+@pytest.fixture
+def can_bus():
+    # a port of our own, so parallel sessions on this host do not hear each other
+    return BusConfig("udp_multicast", None, {"port": _port()})
+
+
+def _udp_run(port, can_bus, duration, clock="batch", poll=None, **kw):
+    run = WorkerRun(scenario.load(SCENARIO), clock, "udp", duration, can=can_bus,
+                    bench_address=("127.0.0.1", port), **kw)
+    try:
+        return run, run.run(poll)
+    finally:
+        run.close()
+
+
+def test_udp_bench_gives_the_in_process_trace_within_tolerance(can_bus):
+    port = _port()
+    server = _bench_server(port)
+    try:
+        run, summary = _udp_run(port, can_bus, 10.0)
+    finally:
+        server.kill()
+    ref = sim.simulate(scenario.load(SCENARIO), duration_s=10.0).trace
+    got = as_records(run.s.trace[: ref.size])
+    assert summary["state"] == "finished" and summary["bench_link"]["lost"] == 0
+    assert summary["can"]["ecu"]["received"] > 500 and summary["can"]["tcu"]["received"] > 500
+    assert summary["shifts"] >= 2 and abs(summary["energy_balance_error"]) < 1e-3
+    assert np.sqrt(np.mean((got["vehicle_speed_kmh"] - ref["vehicle_speed_kmh"]) ** 2)) < 0.2
+    assert np.sqrt(np.mean((got["engine_speed_rpm"] - ref["engine_speed_rpm"]) ** 2)) < 20.0
+    assert np.mean(got["gear"] == ref["gear"]) > 0.98
+
+
+def test_bench_server_that_stops_answering_is_a_fault_within_n_ticks(can_bus):
+    port = _port()
+    server = _bench_server(port, "--drop-after-ticks", "4000")
+    try:
+        run, summary = _udp_run(port, can_bus, 5.0, max_lost=8)
+    finally:
+        server.kill()
+    stop = next(e for e in summary["events"] if e["to"] == "stopping")
+    assert summary["state"] == "faulted" and "lost in a row" in summary["events"][-1]["reason"]
+    assert summary["bench_link"]["last_ok_tick"] == 3999
+    assert stop["sim_time_s"] <= (4000 + 8 + 1) * sim.DT      # detected within N = 8 ticks
+    tr = as_records(run.s.trace[: run.s.rows])
+    assert tr["input_torque_setpoint_nm"][-1] == 0.0          # the safe stop ran to its end
+
+
+def test_killing_the_bench_server_is_a_fault_within_n_ticks(can_bus):
+    port = _port()
+    server = _bench_server(port)
+    killed = {}
+
+    def poll():
+        if run_ref and run_ref[0].s.tick == 4000 and not killed:
+            os.kill(server.pid, signal.SIGKILL)
+            server.wait()
+            killed["tick"] = 4000
+
+    run_ref = []
+    run = WorkerRun(scenario.load(SCENARIO), "batch", "udp", 5.0, can=can_bus, bench_address=("127.0.0.1", port),
+                    max_lost=8)
+    run_ref.append(run)
+    try:
+        summary = run.run(poll)
+    finally:
+        run.close()
+        server.kill()
+    stop = next(e for e in summary["events"] if e["to"] == "stopping")
+    assert summary["state"] == "faulted"
+    assert stop["sim_time_s"] <= (killed["tick"] + 8 + 1) * sim.DT
+
+
+# --- the worker serving a backend over ZeroMQ ---
+
+@pytest.fixture
+def served():
+    cmd, trace = f"tcp://127.0.0.1:{_port(socket.SOCK_STREAM)}", f"tcp://127.0.0.1:{_port(socket.SOCK_STREAM)}"
+    p = subprocess.Popen([*TIL, "worker", "--serve", "--command-address", cmd, "--trace-address", trace,
+                          "--watchdog", "0.3"], stderr=subprocess.DEVNULL)
+    client = WorkerClient(cmd, trace, timeout_s=120.0)
+    assert client.call("status")["state"] == "idle"
+    yield p, client, cmd
+    client.close()
+    p.kill()
+    p.wait()
+
+
+def _load_and_start(client, duration=30.0):
+    r = client.call("load", scenario=SCENARIO, clock="realtime", duration_s=duration)
+    assert r["ok"], r
+    assert client.call("start")["ok"]
+
+
+def _events_until(client, pred, timeout_s=20.0):
+    events, blocks = [], []
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        msg = client.recv(0.5)
+        if msg is None:
+            continue
+        kind, head, rows = msg
+        if kind == "trace":
+            blocks.append(rows)
+        else:
+            events.append(head)
+            if pred(head):
+                return events, blocks
+    raise AssertionError(f"no such event within {timeout_s} s; got {events}")
+
+
+def test_killing_the_backend_stops_the_run_within_the_watchdog_time(served):
+    _, client, cmd = served
+    beat = subprocess.Popen([sys.executable, "-c", (
+        "import time\nfrom rt_worker.worker.ipc import WorkerClient\n"
+        f"c = WorkerClient({cmd!r})\n"
+        "while True:\n    c.call('heartbeat')\n    time.sleep(0.05)\n")])
+    try:
+        time.sleep(1.0)  # the backend (that process) is beating
+        _load_and_start(client)
+        _events_until(client, lambda e: e.get("to") == "running")
+        time.sleep(3.0)  # under way, so the safe stop has torque to ramp off and speed to take away
+        beat.kill()
+        t_kill = time.time()
+    finally:
+        beat.kill()
+    events, blocks = _events_until(client, lambda e: e.get("to") == "aborted", 30.0)
+    stop = next(e for e in events if e.get("to") == "stopping")
+    assert stop["reason"] == "watchdog"
+    assert stop["wall_time"] - t_kill <= 0.3 + 0.1
+    tr = np.concatenate(blocks)
+    after = tr[tr["time_s"] > stop["sim_time_s"]]
+    off = after["time_s"][after["input_torque_setpoint_nm"] == 0.0]
+    assert off.size and off[0] - stop["sim_time_s"] <= 0.1                    # torque off within 100 ms
+    assert np.all(after["input_torque_setpoint_nm"][after["time_s"] >= off[0]] == 0.0)
+
+
+def test_estop_over_zeromq_acts_within_one_tick(served):
+    _, client, _ = served
+    _load_and_start(client)
+    _events_until(client, lambda e: e.get("to") == "running")
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 1.0:
+        client.call("heartbeat")
+        time.sleep(0.05)
+    assert client.call("estop", reason="test", user="pytest")["ok"]
+    events, blocks = _events_until(client, lambda e: e.get("to") == "aborted", 30.0)
+    op = next(e for e in events if e.get("type") == "operator")
+    stop = next(e for e in events if e.get("to") == "stopping")
+    assert op["user"] == "pytest" and stop["reason"] == "e-stop"
+    assert stop["sim_time_s"] - op["sim_time_s"] <= sim.DT + 1e-9
+    tr = np.concatenate(blocks)
+    assert np.all(tr["input_torque_setpoint_nm"][tr["time_s"] > op["sim_time_s"] + 1e-9] == 0.0)
+
+
+def test_unknown_or_malformed_commands_get_an_error_and_change_nothing(served):
+    _, client, _ = served
+    before = client.call("status")
+    for reply in (client.call("launch"), client.send_raw(b"{not json"), client.call("set", name="grade_pct"),
+                  client.call("start"), client.call("estop"), client.call("load", scenario="no-such-scenario"),
+                  client.call("load", scenario=SCENARIO, clock="sometimes")):
+        assert reply["ok"] is False and reply["error"]
+    after = client.call("status")
+    assert after["state"] == before["state"] == "idle" and "summary" not in after
+    # a valid set before a load is refused too, and nothing is loaded
+    assert client.call("set", name="grade_pct", value=5.0)["ok"] is False
+    assert client.call("status")["state"] == "idle"
+
+
+def test_schedule_value_set_during_a_run_changes_the_road(tmp_path):
+    run = WorkerRun(scenario.load(SCENARIO), "batch", "inprocess", 3.0)
+
+    def poll():
+        if run.s.tick == 4000:
+            run.set_value("grade_pct", 8.0)
+
+    try:
+        run.run(poll)
+    finally:
+        run.close()
+    tr = as_records(run.s.trace[: run.s.rows])
+    assert np.all(tr["grade_pct"][tr["time_s"] < 0.99] == 0.0) and np.all(tr["grade_pct"][tr["time_s"] > 1.01] == 8.0)
+    with pytest.raises(ValueError, match="unknown schedule value"):
+        run.set_value("gravity", 1.0)
+    assert safety.R_ESTOP in safety.FAST
