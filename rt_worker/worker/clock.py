@@ -3,8 +3,10 @@
 Busy-waiting on perf_counter_ns: on these VMs a sleep wakes tens to hundreds of microseconds late, a spin
 on a pinned core keeps the tail near 30 us. The schedule is absolute (deadline k = start + k * period), so
 a late tick does not shift the ones after it; ticks after a stall run back to back until caught up.
-Lateness = how long after its deadline a tick started. The histogram has 1 us bins up to 20 ms and keeps
-the exact maximum; recording a tick is two integer operations and allocates nothing.
+Lateness = how long after its deadline a tick started; work = how long the tick's own work took (what the
+loop costs, apart from what the machine does to it). The histograms have 1 us bins up to 200 ms and keep
+the exact maximum; a stall is the start of a run of ticks more than 1 ms late (one pause of the machine
+makes many late ticks while the loop catches up). Recording allocates nothing.
 """
 
 from __future__ import annotations
@@ -16,16 +18,21 @@ import time
 import numpy as np
 
 PERIOD_NS = 250_000
-N_BINS = 20_000
+N_BINS = 200_000
+STALL_NS = 1_000_000
 
 
 class Lateness:
     def __init__(self, period_ns: int = PERIOD_NS):
         self.period_ns = period_ns
-        self.bins = np.zeros(N_BINS + 1, dtype=np.int64)  # last bin: beyond 20 ms
+        self.bins = np.zeros(N_BINS + 1, dtype=np.int64)  # last bin: beyond the range
+        self.work_bins = np.zeros(N_BINS + 1, dtype=np.int64)
         self.ticks = 0
         self.max_ns = 0
+        self.work_max_ns = 0
         self.overruns = 0
+        self.stalls = 0
+        self._late_prev = 0
 
     def add(self, late_ns: int) -> None:
         self.bins[min(late_ns // 1000, N_BINS)] += 1
@@ -34,17 +41,32 @@ class Lateness:
             self.max_ns = late_ns
         if late_ns > self.period_ns:
             self.overruns += 1
+        if late_ns > STALL_NS >= self._late_prev:
+            self.stalls += 1
+        self._late_prev = late_ns
+
+    def add_work(self, work_ns: int) -> None:
+        self.work_bins[min(work_ns // 1000, N_BINS)] += 1
+        if work_ns > self.work_max_ns:
+            self.work_max_ns = work_ns
+
+    @staticmethod
+    def _quantile_us(bins, q: float) -> float | None:
+        n = int(bins.sum())
+        if n == 0:
+            return None
+        return float(np.searchsorted(np.cumsum(bins), q * n, side="left"))  # bin k holds [k, k+1) us
 
     def quantile_us(self, q: float) -> float | None:
-        if self.ticks == 0:
-            return None
-        k = int(np.searchsorted(np.cumsum(self.bins), q * self.ticks, side="left"))
-        return float(k)  # bin k holds [k, k+1) us: report its lower edge
+        return self._quantile_us(self.bins, q)
 
     def summary(self) -> dict:
+        w = self.work_bins
         return {"ticks": self.ticks, "p50_us": self.quantile_us(0.5), "p99_us": self.quantile_us(0.99),
                 "p999_us": self.quantile_us(0.999), "max_us": self.max_ns / 1000.0, "overruns": self.overruns,
-                "period_us": self.period_ns / 1000.0}
+                "stalls_over_1ms": self.stalls, "period_us": self.period_ns / 1000.0,
+                "work_p50_us": self._quantile_us(w, 0.5), "work_p99_us": self._quantile_us(w, 0.99),
+                "work_p999_us": self._quantile_us(w, 0.999), "work_max_us": self.work_max_ns / 1000.0}
 
 
 def busy_wait_until(deadline_ns: int) -> int:

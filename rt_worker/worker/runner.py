@@ -173,7 +173,8 @@ class WorkerRun:
         next_ns = time.perf_counter_ns()
         while True:
             if realtime:
-                lat.add(busy_wait_until(next_ns) - next_ns)
+                started = busy_wait_until(next_ns)
+                lat.add(started - next_ns)
                 next_ns += PERIOD_NS
             if poll is not None:
                 poll()
@@ -204,6 +205,8 @@ class WorkerRun:
                 pub.publish_block(ring)
             if ss[safety.S_NEW_TRIPS] != 0.0:
                 self._report_trips(tick)
+            if realtime:
+                lat.add_work(time.perf_counter_ns() - started)
             tick += 1
             s.tick = tick
             if ss[safety.S_ACTIVE] != 0.0 and self.sm.state == "running":

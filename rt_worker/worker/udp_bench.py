@@ -144,6 +144,7 @@ class BenchServer:
         self.log = log
         self.run = None
         self.tcu = None
+        self.ticks = 0
 
     def _init(self, msg: dict) -> dict:
         self._drop()
@@ -199,7 +200,8 @@ class BenchServer:
     def serve_forever(self) -> None:
         self.log(f"bench-server: listening on udp {self.address[0]}:{self.address[1]}")
         while True:
-            self.sock.settimeout(LINK_TIMEOUT_S if self.run is not None else None)
+            # the link watchdog arms with the first tick: between init and start the worker may wait
+            self.sock.settimeout(LINK_TIMEOUT_S if self.run is not None and self.ticks > 0 else None)
             try:
                 data, peer = self.sock.recvfrom(65536)
             except TimeoutError:
