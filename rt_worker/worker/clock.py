@@ -4,9 +4,10 @@ Busy-waiting on perf_counter_ns: on these VMs a sleep wakes tens to hundreds of 
 on a pinned core keeps the tail near 30 us. The schedule is absolute (deadline k = start + k * period), so
 a late tick does not shift the ones after it; ticks after a stall run back to back until caught up.
 Lateness = how long after its deadline a tick started; work = how long the tick's own work took (what the
-loop costs, apart from what the machine does to it). The histograms have 1 us bins up to 200 ms and keep
-the exact maximum; a stall is the start of a run of ticks more than 1 ms late (one pause of the machine
-makes many late ticks while the loop catches up). Recording allocates nothing.
+loop costs, apart from what the machine does to it). The histograms have 1 us bins up to 2 ms, 100 us
+bins from there to 200 ms (small enough that a status query or the live timing event stays cheap inside
+the loop) and keep the exact maximum; a stall is the start of a run of ticks more than 1 ms late (one
+pause of the machine makes many late ticks while the loop catches up). Recording allocates nothing.
 """
 
 from __future__ import annotations
@@ -18,7 +19,9 @@ import time
 import numpy as np
 
 PERIOD_NS = 250_000
-N_BINS = 200_000
+FINE_NS, FINE_BINS = 2_000_000, 2000      # 1 us bins below 2 ms
+COARSE_NS, COARSE_BINS = 100_000, 1980   # 100 us bins from 2 ms to 200 ms
+N_BINS = FINE_BINS + COARSE_BINS
 STALL_NS = 1_000_000
 
 
@@ -34,8 +37,14 @@ class Lateness:
         self.stalls = 0
         self._late_prev = 0
 
+    @staticmethod
+    def _bin(ns: int) -> int:
+        if ns < FINE_NS:
+            return ns // 1000
+        return min(FINE_BINS + (ns - FINE_NS) // COARSE_NS, N_BINS)
+
     def add(self, late_ns: int) -> None:
-        self.bins[min(late_ns // 1000, N_BINS)] += 1
+        self.bins[self._bin(late_ns)] += 1
         self.ticks += 1
         if late_ns > self.max_ns:
             self.max_ns = late_ns
@@ -46,28 +55,29 @@ class Lateness:
         self._late_prev = late_ns
 
     def add_work(self, work_ns: int) -> None:
-        self.work_bins[min(work_ns // 1000, N_BINS)] += 1
+        self.work_bins[self._bin(work_ns)] += 1
         if work_ns > self.work_max_ns:
             self.work_max_ns = work_ns
 
     @staticmethod
-    def _quantile_us(bins, q: float) -> float | None:
-        n = int(bins.sum())
+    def _quantiles_us(bins, qs) -> list[float | None]:
+        cum = np.cumsum(bins)
+        n = int(cum[-1])
         if n == 0:
-            return None
-        return float(np.searchsorted(np.cumsum(bins), q * n, side="left"))  # bin k holds [k, k+1) us
+            return [None] * len(qs)
+        ks = np.searchsorted(cum, np.asarray(qs) * n, side="left")
+        # the lower edge of each bin, in us
+        return [float(k) if k < FINE_BINS else (FINE_NS + (int(k) - FINE_BINS) * COARSE_NS) / 1000.0 for k in ks]
 
     def quantile_us(self, q: float) -> float | None:
-        return self._quantile_us(self.bins, q)
+        return self._quantiles_us(self.bins, (q,))[0]
 
     def summary(self) -> dict:
-        w = self.work_bins
-        return {"ticks": self.ticks, "p50_us": self.quantile_us(0.5), "p99_us": self.quantile_us(0.99),
-                "p999_us": self.quantile_us(0.999), "max_us": self.max_ns / 1000.0, "overruns": self.overruns,
-                "stalls_over_1ms": self.stalls, "period_us": self.period_ns / 1000.0,
-                "work_p50_us": self._quantile_us(w, 0.5), "work_p99_us": self._quantile_us(w, 0.99),
-                "work_p999_us": self._quantile_us(w, 0.999), "work_max_us": self.work_max_ns / 1000.0}
-
+        p50, p99, p999 = self._quantiles_us(self.bins, (0.5, 0.99, 0.999))
+        w50, w99, w999 = self._quantiles_us(self.work_bins, (0.5, 0.99, 0.999))
+        return {"ticks": self.ticks, "p50_us": p50, "p99_us": p99, "p999_us": p999, "max_us": self.max_ns / 1000.0,
+                "overruns": self.overruns, "stalls_over_1ms": self.stalls, "period_us": self.period_ns / 1000.0,
+                "work_p50_us": w50, "work_p99_us": w99, "work_p999_us": w999, "work_max_us": self.work_max_ns / 1000.0}
 
 def busy_wait_until(deadline_ns: int) -> int:
     """Spin until perf_counter_ns() >= deadline_ns; returns the time it did."""

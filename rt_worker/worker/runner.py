@@ -13,6 +13,7 @@ ring, block publish, events. The `batch` clock is the same loop without pacing.
 
 from __future__ import annotations
 
+import copy
 import time
 from collections.abc import Callable
 
@@ -38,6 +39,7 @@ END_STATE = {safety.R_END: "finished", safety.R_STOP: "finished", safety.R_ESTOP
              safety.R_ALARM: "aborted", safety.R_SHUTDOWN: "aborted", safety.R_WATCHDOG: "aborted",
              safety.R_FAULT: "faulted"}
 BLOCK_TICKS = 100          # trace rows per published block (25 ms at 4 kHz)
+TIMING_EVENT_TICKS = 4000  # the lateness histogram's figures go out live once a second
 TEARDOWN_LIMIT_S = 30.0    # a safe stop that has not reached rest by then is a fault
 
 
@@ -100,8 +102,6 @@ class WorkerRun:
     def _warm(self) -> None:
         """Compile (or load from the cache) the tick functions on scratch copies, so tick 0 is on time."""
         s = self.s
-        import copy
-
         ms, ps, b, st = (copy.deepcopy(x) for x in (s.ms, s.ps, s.buf, s.safety_state))
         row = np.zeros_like(s.row)
         ticks.tick_model(s.params.model, ms, s.prog, s.safety, st, 0, b)
@@ -191,7 +191,10 @@ class WorkerRun:
                 ticks.tick_bench_and_finish(bp, ps, ms, sp, st, b, tick, row, ring, k)
                 tcu.send_due(tick, b.tcu_tx)
             else:
-                udp.exchange(tick, b.setp, b.meas, row)
+                # a dead link is not waited on: the drives' own communication-loss reaction takes over
+                # (til bench-server drops the run), the model side finishes its safe-stop ramps
+                if not udp.link_failed:
+                    udp.exchange(tick, b.setp, b.meas, row)
                 ticks.tick_finish(ms, sp, st, b, tick, row, ring, k)
                 if udp.link_failed and ss[safety.S_REASON] != safety.R_FAULT:
                     self.fault = f"bench link: {udp.stats['consecutive_lost']} replies lost in a row"
@@ -207,11 +210,13 @@ class WorkerRun:
                 self._report_trips(tick)
             if realtime:
                 lat.add_work(time.perf_counter_ns() - started)
+                if tick % TIMING_EVENT_TICKS == 0 and pub is not None:
+                    pub.publish_event({"type": "timing", "sim_time_s": tick * sim.DT, **lat.summary()})
             tick += 1
             s.tick = tick
             if ss[safety.S_ACTIVE] != 0.0 and self.sm.state == "running":
                 self.sm.to("stopping", safety.REASONS[int(ss[safety.S_REASON])], tick * sim.DT)
-            if ss[safety.S_DONE] != 0.0 or (udp is not None and udp.link_failed and tick > n_end):
+            if ss[safety.S_DONE] != 0.0:
                 break
             if tick >= limit_ticks:
                 raise RuntimeError(f"safe stop did not reach rest within {TEARDOWN_LIMIT_S} s")

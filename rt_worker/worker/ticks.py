@@ -21,30 +21,34 @@ def tick_model(mp, ms, prog, sp, st, tick, b):
 
 
 @njit(cache=True)
-def tick_bench_and_finish(bp, ps, ms, sp, st, b, tick, row, ring, ring_row):
-    """In-process bench: plant step, then the rest of the tick; the row also goes to ring[ring_row]."""
+def bench_tick(bp, ps, b, row):
+    """The simulated bench's tick: plant step and its trace channels. Compiled once and called (not
+    inlined) by the two entry points below, so the plant is compiled once for the worker."""
     plant.step(bp, ps, b.setp, b.tcu_rx, b.meas, b.tcu_tx, sim.DT)
     sim.record_bench(row, ps)
-    sim.finish_half(ms, sp, st, b, tick, row)
-    for c in range(row.shape[0]):
-        ring[ring_row, c] = row[c]
 
 
 @njit(cache=True)
 def tick_finish(ms, sp, st, b, tick, row, ring, ring_row):
-    """Remote bench: its measurements are in b.meas and its BENCH_CHANNELS already in row."""
+    """The rest of the tick once the bench has answered: b.meas and the BENCH_CHANNELS of row are filled."""
     sim.finish_half(ms, sp, st, b, tick, row)
     for c in range(row.shape[0]):
         ring[ring_row, c] = row[c]
 
 
 @njit(cache=True)
-def bench_server_step(bp, ps, setp, tcu_rx, meas, tcu_tx, row, out, n_meas):
-    """The bench process's tick: plant step; out = measurements then the BENCH_CHANNELS of the row."""
-    plant.step(bp, ps, setp, tcu_rx, meas, tcu_tx, sim.DT)
-    sim.record_bench(row, ps)
+def tick_bench_and_finish(bp, ps, ms, sp, st, b, tick, row, ring, ring_row):
+    """In-process bench: its tick, then the rest of the tick (one call from Python instead of two)."""
+    bench_tick(bp, ps, b, row)
+    tick_finish(ms, sp, st, b, tick, row, ring, ring_row)
+
+
+@njit(cache=True)
+def bench_server_step(bp, ps, b, row, out, n_meas):
+    """The bench process's tick: out = measurements then the BENCH_CHANNELS of the row."""
+    bench_tick(bp, ps, b, row)
     for i in range(n_meas):
-        out[i] = meas[i]
+        out[i] = b.meas[i]
     chans = sim.BENCH_CHANNELS
     for k in range(chans.shape[0]):
         out[n_meas + k] = row[chans[k]]

@@ -157,7 +157,6 @@ class BenchServer:
         self.row = np.zeros_like(s.row)
         self.out = bytearray(HEADER.size + 8 * N_REPLY)
         self.out_view = np.frombuffer(self.out, dtype=np.float64, offset=HEADER.size)
-        self.setp = np.zeros(bi.N_SETPOINTS)
         self._warm(s)
         self.log(f"bench-server: run '{sc.name}' ready, TCU on CAN {msg.get('can')}")
         return {"op": "ready", "n_reply": N_REPLY}
@@ -165,8 +164,7 @@ class BenchServer:
     def _warm(self, s) -> None:
         """Compile (or load) the step on scratch copies so that the first tick answers in time."""
         b, ps = copy.deepcopy(s.buf), copy.deepcopy(s.ps)
-        bench_server_step(s.params.bench, ps, self.setp, b.tcu_rx, b.meas, b.tcu_tx, self.row.copy(),
-                          self.out_view.copy(), bi.N_MEASUREMENTS)
+        bench_server_step(s.params.bench, ps, b, self.row.copy(), self.out_view.copy(), bi.N_MEASUREMENTS)
 
     def _drop(self):
         if self.tcu is not None:
@@ -185,11 +183,10 @@ class BenchServer:
     def _tick(self, data: bytes, peer) -> None:
         s = self.run
         _, seq, tick = HEADER.unpack_from(data, 0)
-        self.setp[:] = np.frombuffer(data, dtype=np.float64, count=bi.N_SETPOINTS, offset=HEADER.size)
         b = s.buf
+        b.setp[:] = np.frombuffer(data, dtype=np.float64, count=bi.N_SETPOINTS, offset=HEADER.size)
         self.tcu.receive_into(b.tcu_rx)
-        bench_server_step(s.params.bench, s.ps, self.setp, b.tcu_rx, b.meas, b.tcu_tx, self.row, self.out_view,
-                          bi.N_MEASUREMENTS)
+        bench_server_step(s.params.bench, s.ps, b, self.row, self.out_view, bi.N_MEASUREMENTS)
         self.tcu.send_due(tick, b.tcu_tx)
         self.ticks += 1
         if self.drop_after_ticks is not None and self.ticks > self.drop_after_ticks:

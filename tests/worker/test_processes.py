@@ -71,7 +71,7 @@ def test_bench_server_that_stops_answering_is_a_fault_within_n_ticks(can_bus):
     port = _port()
     server = _bench_server(port, "--drop-after-ticks", "4000")
     try:
-        run, summary = _udp_run(port, can_bus, 5.0, max_lost=8)
+        run, summary = _udp_run(port, can_bus, 5.0, max_lost=8, udp_timeout_s=0.05)
     finally:
         server.kill()
     stop = next(e for e in summary["events"] if e["to"] == "stopping")
@@ -95,7 +95,7 @@ def test_killing_the_bench_server_is_a_fault_within_n_ticks(can_bus):
 
     run_ref = []
     run = WorkerRun(scenario.load(SCENARIO), "batch", "udp", 5.0, can=can_bus, bench_address=("127.0.0.1", port),
-                    max_lost=8)
+                    max_lost=8, udp_timeout_s=0.05)
     run_ref.append(run)
     try:
         summary = run.run(poll)
@@ -184,6 +184,7 @@ def test_estop_over_zeromq_acts_within_one_tick(served):
     op = next(e for e in events if e.get("type") == "operator")
     stop = next(e for e in events if e.get("to") == "stopping")
     assert op["user"] == "pytest" and stop["reason"] == "e-stop"
+    assert any(e.get("type") == "timing" and e["ticks"] > 0 for e in events)   # lateness published live
     assert stop["sim_time_s"] - op["sim_time_s"] <= sim.DT + 1e-9
     tr = np.concatenate(blocks)
     assert np.all(tr["input_torque_setpoint_nm"][tr["time_s"] > op["sim_time_s"] + 1e-9] == 0.0)
