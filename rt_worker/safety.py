@@ -5,8 +5,8 @@ trips (a spike of one tick on a noisy torque meter is not an alarm). Reactions b
   warning   an event; the run goes on.
   alarm     a controlled safe stop: input torque ramped to zero at ramp_nm_s, output dynos to rest at
             decel_rad_s2; the run ends `aborted`.
-  shutdown  the fast safe stop (as E-stop): input torque to zero within one tick, the same bounded
-            deceleration of the output dynos; `aborted`.
+  shutdown  the fast safe stop (as E-stop and a bench fault): input torque to zero within one tick, the
+            same bounded deceleration of the output dynos; `aborted` (a fault: `faulted`).
 The safe stop overrides the model side's setpoints after it has run (so the model's own state keeps
 going and the trace shows what it wanted); it is finished when the torque setpoint is zero and both
 output dynos are at rest. Defaults are maps/safety/limits.yaml (the bench's own protection); a scenario
@@ -34,7 +34,7 @@ DEFAULT_LIMITS = MAPS_DIR / "safety" / "limits.yaml"
 # why a safe stop runs (S_REASON); the worker maps them to its run states
 R_NONE, R_END, R_STOP, R_ESTOP, R_ALARM, R_SHUTDOWN, R_WATCHDOG, R_FAULT = 0, 1, 2, 3, 4, 5, 6, 7
 REASONS = ("none", "end of scenario", "operator stop", "e-stop", "alarm", "shutdown limit", "watchdog", "bench fault")
-FAST = (R_ESTOP, R_SHUTDOWN)
+FAST = (R_ESTOP, R_SHUTDOWN, R_FAULT)  # torque cut within one tick
 
 # safe-stop state (SafetyState.s)
 S_ACTIVE, S_REASON, S_TORQUE, S_SPEED_L, S_SPEED_R, S_DONE, S_TRIPPED_LEVEL, S_NEW_TRIPS = range(8)
@@ -112,6 +112,11 @@ def make_state(n_limits: int) -> SafetyState:
 
 
 @njit(cache=True, inline="always")
+def _fast(reason):
+    return reason == R_ESTOP or reason == R_SHUTDOWN or reason == R_FAULT
+
+
+@njit(cache=True, inline="always")
 def begin(st, reason):
     """Start a safe stop (the first reason wins; a fast reason upgrades a controlled stop)."""
     s = st.s
@@ -119,7 +124,7 @@ def begin(st, reason):
         s[S_ACTIVE] = 1.0
         s[S_REASON] = reason
         s[S_TORQUE] = np.nan  # taken from the first overridden setpoint
-    elif (reason == R_ESTOP or reason == R_SHUTDOWN) and not (s[S_REASON] == R_ESTOP or s[S_REASON] == R_SHUTDOWN):
+    elif _fast(reason) and not _fast(s[S_REASON]):
         s[S_REASON] = reason
 
 
@@ -165,8 +170,7 @@ def override(sp, st, setp, dt):
         s[S_TORQUE] = setp[bi.SP_IN_TORQUE_MEAN_NM]
         s[S_SPEED_L] = setp[bi.SP_OUT_SPEED_L]
         s[S_SPEED_R] = setp[bi.SP_OUT_SPEED_R]
-    fast = s[S_REASON] == R_ESTOP or s[S_REASON] == R_SHUTDOWN
-    s[S_TORQUE] = 0.0 if fast else _toward_zero(s[S_TORQUE], sp.ramp_nm_s * dt)
+    s[S_TORQUE] = 0.0 if _fast(s[S_REASON]) else _toward_zero(s[S_TORQUE], sp.ramp_nm_s * dt)
     s[S_SPEED_L] = _toward_zero(s[S_SPEED_L], sp.decel_rad_s2 * dt)
     s[S_SPEED_R] = _toward_zero(s[S_SPEED_R], sp.decel_rad_s2 * dt)
     setp[bi.SP_IN_TORQUE_MEAN_NM] = s[S_TORQUE]

@@ -20,7 +20,7 @@ from rt_worker.worker.runner import StateMachine, WorkerRun
 def run_standalone(scenario: str, clock: str, duration_s: float | None, bench: str, can: str | None,
                    bench_address=None, max_lost: int = 8) -> dict:
     sc = scenario_mod.load(scenario)
-    cfg = BusConfig.parse(can) if can else (BusConfig("udp_multicast") if bench == "udp" else None)
+    cfg = BusConfig.parse(can) if can else None
     run = WorkerRun(sc, clock, bench, duration_s, can=cfg, bench_address=bench_address, max_lost=max_lost)
     try:
         return run.run()
@@ -61,12 +61,13 @@ class Server:
                 raise RuntimeError(f"load: a run is {self.sm.state}")
             sc = scenario_mod.load(cmd.scenario) if isinstance(cmd.scenario, str) else \
                 scenario_mod.parse(cmd.scenario, "load")
+            can = BusConfig.parse(self.can) if self.can else None
+            # the new run is built before the old one goes: a load that fails leaves the loaded run as it was
+            new = WorkerRun(sc, cmd.clock, cmd.bench, cmd.duration_s, can=can, bench_address=self.bench_address,
+                            publisher=self.trace, machine=self.sm, watchdog_s=self.watchdog_s)
             if self.run is not None:
                 self.run.close()
-            can = BusConfig.parse(self.can) if self.can else (BusConfig("udp_multicast") if cmd.bench == "udp"
-                                                               else None)
-            self.run = WorkerRun(sc, cmd.clock, cmd.bench, cmd.duration_s, can=can, bench_address=self.bench_address,
-                                 publisher=self.trace, machine=self.sm, watchdog_s=self.watchdog_s)
+            self.run = new
             self.last_summary = None
             return {"state": self.sm.state, "scenario": sc.name}
         if name == "start":
@@ -75,6 +76,9 @@ class Server:
             self.start_requested = True
             return {"state": "running"}
         if name in ("stop", "estop"):
+            if self.start_requested:  # start and stop in one batch of commands: the run never starts
+                self.start_requested = False
+                return {"state": self.sm.state, "cancelled": "start"}
             if not running:
                 raise RuntimeError(f"{name}: no run in progress (state {self.sm.state})")
             code = safety.R_STOP if name == "stop" else safety.R_ESTOP
@@ -97,16 +101,21 @@ class Server:
 
     def serve_forever(self) -> None:
         commands = self.commands
-        while not self.quit:
-            commands.poll(self.handle)
-            if self.start_requested:
-                self.start_requested = False
-                self.last_summary = self.run.run(poll=lambda: commands.poll(self.handle),
-                                                 heartbeat=lambda: commands.last_message_monotonic)
-                self.trace.publish_event({"type": "summary", "summary": _jsonable(self.last_summary)})
-                continue
-            time.sleep(0.001)
-        self.close()
+        try:
+            while not self.quit:
+                try:
+                    commands.poll(self.handle)
+                except Exception as e:  # noqa: BLE001 - a handler bug was answered; the worker keeps serving
+                    self.trace.publish_event({"type": "error", "error": f"{e.__class__.__name__}: {e}"})
+                if self.start_requested and not self.quit:
+                    self.start_requested = False
+                    self.last_summary = self.run.run(poll=lambda: commands.poll(self.handle),
+                                                     heartbeat=lambda: commands.last_message_monotonic)
+                    self.trace.publish_event({"type": "summary", "summary": _jsonable(self.last_summary)})
+                    continue
+                time.sleep(0.001)
+        finally:
+            self.close()
 
     def close(self) -> None:
         if self.run is not None:

@@ -41,6 +41,7 @@ END_STATE = {safety.R_END: "finished", safety.R_STOP: "finished", safety.R_ESTOP
 BLOCK_TICKS = 100          # trace rows per published block (25 ms at 4 kHz)
 TIMING_EVENT_TICKS = 4000  # the lateness histogram's figures go out live once a second
 TEARDOWN_LIMIT_S = 30.0    # a safe stop that has not reached rest by then is a fault
+SET_RANGES = {"grade_pct": (-40.0, 40.0), "mu_left": (0.01, 1.5), "mu_right": (0.01, 1.5)}  # as the schedules
 
 
 class StateMachine:
@@ -77,7 +78,15 @@ class WorkerRun:
         self.publisher = publisher
         self.watchdog_s = watchdog_s
         self.s = sim.Simulation(sc, duration_s=duration_s)
-        self.can_config = can or BusConfig("virtual", f"til-{id(self)}")
+        if can is None:
+            can = BusConfig("virtual", f"til-{id(self)}") if bench == "inprocess" else BusConfig("udp_multicast")
+        if bench == "udp" and can.interface == "virtual":
+            raise ValueError("the UDP bench's TCU is in another process: a `virtual` CAN bus cannot reach it "
+                             "(use udp_multicast, or a real bus)")
+        self.can_config = can
+        # room for the teardown's rows after the scenario (the published blocks carry them in any case)
+        extra = int(TEARDOWN_LIMIT_S / (self.s.decim * sim.DT)) + 1
+        self.s.trace = np.zeros((self.s.trace.shape[0] + extra, N_CHANNELS))
         self.ecu = CanNode("ECU", self.can_config)
         self.tcu = None
         self.udp = None
@@ -107,6 +116,7 @@ class WorkerRun:
         ticks.tick_model(s.params.model, ms, s.prog, s.safety, st, 0, b)
         ticks.tick_bench_and_finish(s.params.bench, ps, ms, s.safety, st, b, 0, row, self.ring, 0)
         ticks.tick_finish(ms, s.safety, st, b, 0, row, self.ring, 0)
+        safety.begin(st, safety.R_STOP)  # a numba dispatcher too: its first call would stall a tick
 
     # commands from the backend (any thread-free caller between ticks)
     def request_stop(self, reason_code: int) -> None:
@@ -118,6 +128,11 @@ class WorkerRun:
         slots = {"grade_pct": side.M_GRADE_SET, "mu_left": side.M_MU_L_SET, "mu_right": side.M_MU_R_SET}
         if name not in slots:
             raise ValueError(f"set: unknown schedule value '{name}' (known: {', '.join(slots)})")
+        lo, hi = SET_RANGES[name]
+        if not lo <= value <= hi:
+            raise ValueError(f"set: {name} = {value} is outside {lo}..{hi}")
+        if self.sm.state not in ("ready", "running", "stopping"):
+            raise RuntimeError(f"set: the run is {self.sm.state}")
         self.s.ms.misc[slots[name]] = value
 
     def _emit(self, ev: dict) -> None:
@@ -148,15 +163,47 @@ class WorkerRun:
                     self._loop(poll, heartbeat)
             else:
                 self._loop(poll, heartbeat)
-        except Exception as e:  # noqa: BLE001 - any error in the loop is a fault with a safe end
-            self.fault = f"{e.__class__.__name__}: {e}"
+        except BaseException as e:  # noqa: BLE001 - any error (or Ctrl-C) in the loop ends with the safe stop
+            interrupted = not isinstance(e, Exception)
+            self.fault = "interrupted" if interrupted else f"{e.__class__.__name__}: {e}"
             if self.sm.state == "running":
                 self.sm.to("stopping", f"error in the loop: {self.fault}", self.s.tick * sim.DT)
-            self.sm.to("faulted", self.fault, self.s.tick * sim.DT)
+            self._emergency_teardown()
+            if self.sm.state == "stopping":
+                self.sm.to("aborted" if interrupted else "faulted", f"{self.fault}; torque cut", self.s.tick * sim.DT)
         self.wall_s = time.perf_counter() - t0
         if self.udp is not None:
             self.bench_report = self.udp.end()
-        return self.summary()
+        try:
+            return self.summary()
+        except Exception as e:  # noqa: BLE001 - a summary that cannot be made must not take the worker down
+            return {"scenario": self.s.scenario.name, "state": self.sm.state, "summary_error": str(e),
+                    "events": self.sm.events[self._ev0:]}
+
+    def _emergency_teardown(self) -> None:
+        """After an error in the loop: a fast stop, ticked with the bare minimum (model half and bench, no
+        commands, CAN or publishing) until the setpoints are at rest, at most TEARDOWN_LIMIT_S."""
+        s = self.s
+        st = s.safety_state
+        st.s[safety.S_REASON] = safety.R_FAULT
+        st.s[safety.S_ACTIVE] = 1.0
+        try:
+            for _ in range(int(TEARDOWN_LIMIT_S / sim.DT)):
+                tick = s.tick
+                ticks.tick_model(s.params.model, s.ms, s.prog, s.safety, st, tick, s.buf)
+                k = tick % BLOCK_TICKS
+                if self.udp is None:
+                    ticks.tick_bench_and_finish(s.params.bench, s.ps, s.ms, s.safety, st, s.buf, tick, s.row,
+                                                self.ring, k)
+                else:
+                    if not self.udp.link_failed:
+                        self.udp.exchange(tick, s.buf.setp, s.buf.meas, s.row)
+                    ticks.tick_finish(s.ms, s.safety, st, s.buf, tick, s.row, self.ring, k)
+                s.tick = tick + 1
+                if st.s[safety.S_DONE]:
+                    return
+        except Exception as e:  # noqa: BLE001 - nothing more can be done from here; the drives' own watchdogs act
+            self.fault += f"; teardown failed: {e}"
 
     def _loop(self, poll, heartbeat) -> None:
         s = self.s
@@ -196,10 +243,11 @@ class WorkerRun:
                 if not udp.link_failed:
                     udp.exchange(tick, b.setp, b.meas, row)
                 ticks.tick_finish(ms, sp, st, b, tick, row, ring, k)
-                if udp.link_failed and ss[safety.S_REASON] != safety.R_FAULT:
+                if udp.link_failed and self.fault is None:
                     self.fault = f"bench link: {udp.stats['consecutive_lost']} replies lost in a row"
-                    ss[safety.S_ACTIVE] = 0.0  # a fault overrides any stop already running
-                    safety.begin(st, safety.R_FAULT)
+                    if ss[safety.S_ACTIVE] == 0.0:
+                        safety.begin(st, safety.R_FAULT)
+                    ss[safety.S_REASON] = safety.R_FAULT  # overrides a stop already running, keeps its ramps
             ecu.receive_into(b.ecu_rx)
             if tick % decim == 0 and s.rows < s.trace.shape[0]:
                 s.trace[s.rows] = row
@@ -216,6 +264,7 @@ class WorkerRun:
             s.tick = tick
             if ss[safety.S_ACTIVE] != 0.0 and self.sm.state == "running":
                 self.sm.to("stopping", safety.REASONS[int(ss[safety.S_REASON])], tick * sim.DT)
+                limit_ticks = tick + int(TEARDOWN_LIMIT_S / sim.DT)
             if ss[safety.S_DONE] != 0.0:
                 break
             if tick >= limit_ticks:

@@ -205,8 +205,9 @@ class BenchServer:
                 self.log("bench-server: link lost during a run: drives to their safe state, run dropped")
                 self._drop()
                 continue
-            if data[:4] == SETP_MAGIC and self.run is not None:
-                self._tick(data, peer)
+            if data[:4] == SETP_MAGIC:
+                if self.run is not None and len(data) == HEADER.size + 8 * bi.N_SETPOINTS:
+                    self._tick(data, peer)
                 continue
             if data[:1] != b"{":
                 continue

@@ -202,6 +202,16 @@ def test_unknown_or_malformed_commands_get_an_error_and_change_nothing(served):
     # a valid set before a load is refused too, and nothing is loaded
     assert client.call("set", name="grade_pct", value=5.0)["ok"] is False
     assert client.call("status")["state"] == "idle"
+    # a load that fails leaves the loaded run as it was
+    assert client.call("load", scenario=SCENARIO, clock="batch", duration_s=1.0)["ok"]
+    bad = client.call("load", scenario={"name": "x", "parameter_set": "nope", "duration_s": 1.0,
+                                        "profile": {"pedal": [[0, 0]]}})
+    assert bad["ok"] is False and "nope" in bad["error"]
+    assert client.call("status")["state"] == "ready"
+    assert client.call("set", name="mu_left", value=9.0)["ok"] is False          # outside the schedule range
+    assert client.call("start")["ok"]
+    summary = _events_until(client, lambda e: e.get("type") == "summary", 60.0)[0][-1]["summary"]
+    assert summary["scenario"] == SCENARIO and summary["state"] == "finished"   # the first load ran
 
 
 def test_schedule_value_set_during_a_run_changes_the_road(tmp_path):
@@ -219,4 +229,6 @@ def test_schedule_value_set_during_a_run_changes_the_road(tmp_path):
     assert np.all(tr["grade_pct"][tr["time_s"] < 0.99] == 0.0) and np.all(tr["grade_pct"][tr["time_s"] > 1.01] == 8.0)
     with pytest.raises(ValueError, match="unknown schedule value"):
         run.set_value("gravity", 1.0)
+    with pytest.raises(ValueError, match="outside"):
+        run.set_value("mu_left", 0.0)
     assert safety.R_ESTOP in safety.FAST

@@ -128,3 +128,26 @@ def test_estop_takes_effect_on_the_tick_it_arrives():
     # the tick of arrival (8000) already sent zero torque
     got = dict(rows_at)
     assert got[8000] > 5.0 and got[8001] == 0.0
+
+
+def test_an_error_in_the_loop_ends_faulted_with_the_torque_cut():
+    run = WorkerRun(scenario.load(SCENARIO), "batch", "inprocess", DURATION_S)
+
+    def poll():
+        if run.s.tick == 8000:
+            raise KeyError("a bug in a command handler")
+
+    try:
+        summary = run.run(poll)
+    finally:
+        run.close()
+    assert summary["state"] == "faulted" and "KeyError" in summary["events"][-1]["reason"]
+    assert [e["to"] for e in summary["events"]][-2:] == ["stopping", "faulted"]
+    assert run.s.buf.setp[0] == 0.0 and run.s.safety_state.s[safety.S_DONE] == 1.0
+
+
+def test_udp_bench_refuses_a_process_local_can_bus():
+    from rt_worker.worker.can_bus import BusConfig
+
+    with pytest.raises(ValueError, match="virtual"):
+        WorkerRun(scenario.load(SCENARIO), "batch", "udp", 1.0, can=BusConfig("virtual", "x"))
