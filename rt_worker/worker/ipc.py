@@ -174,12 +174,14 @@ class CommandServer:
         # the watchdog's grace period starts when the server does, not at the epoch
         self.last_message_monotonic = time.monotonic()
 
-    def poll(self, handler: Callable[[BaseModel], dict | None]) -> int:
-        """Handle every waiting request without blocking; returns how many. With nothing waiting it costs one
-        getsockopt (about 1 us): cheaper than a NOBLOCK recv, whose zmq.Again exception costs ~3 us."""
+    def poll(self, handler: Callable[[BaseModel], dict | None], max_requests: int | None = None) -> int:
+        """Handle the waiting requests without blocking (at most max_requests: inside the tick loop a flood of
+        requests must not stretch one tick; the rest wait for the next); returns how many. With nothing
+        waiting it costs one getsockopt (about 1 us): cheaper than a NOBLOCK recv, whose zmq.Again exception
+        costs ~3 us."""
         sock = self._sock
         n = 0
-        while sock.getsockopt(_EVENTS) & _POLLIN:
+        while (max_requests is None or n < max_requests) and sock.getsockopt(_EVENTS) & _POLLIN:
             frames = sock.recv_multipart(_NOBLOCK)
             self.last_message_monotonic = time.monotonic()  # any request, valid or not, proves the backend lives
             n += 1

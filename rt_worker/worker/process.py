@@ -16,6 +16,8 @@ from rt_worker.worker import ipc
 from rt_worker.worker.can_bus import BusConfig
 from rt_worker.worker.runner import StateMachine, WorkerRun
 
+COMMANDS_PER_TICK = 2  # during a run; an e-stop queued behind a flood still lands within a few ticks
+
 
 def run_standalone(scenario: str, clock: str, duration_s: float | None, bench: str, can: str | None,
                    bench_address=None, max_lost: int = 8) -> dict:
@@ -109,7 +111,7 @@ class Server:
                     self.trace.publish_event({"type": "error", "error": f"{e.__class__.__name__}: {e}"})
                 if self.start_requested and not self.quit:
                     self.start_requested = False
-                    self.last_summary = self.run.run(poll=lambda: commands.poll(self.handle),
+                    self.last_summary = self.run.run(poll=lambda: commands.poll(self.handle, COMMANDS_PER_TICK),
                                                      heartbeat=lambda: commands.last_message_monotonic)
                     self.trace.publish_event({"type": "summary", "summary": _jsonable(self.last_summary)})
                     continue

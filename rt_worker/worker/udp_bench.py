@@ -145,6 +145,7 @@ class BenchServer:
         self.run = None
         self.tcu = None
         self.ticks = 0
+        self.peer = None
 
     def _init(self, msg: dict) -> dict:
         self._drop()
@@ -206,7 +207,8 @@ class BenchServer:
                 self._drop()
                 continue
             if data[:4] == SETP_MAGIC:
-                if self.run is not None and len(data) == HEADER.size + 8 * bi.N_SETPOINTS:
+                # ticks only from the worker that set the run up, and only whole ones
+                if self.run is not None and peer == self.peer and len(data) == HEADER.size + 8 * bi.N_SETPOINTS:
                     self._tick(data, peer)
                 continue
             if data[:1] != b"{":
@@ -216,6 +218,8 @@ class BenchServer:
                 op = msg.get("op")
                 reply = self._init(msg) if op == "init" else self._end() if op == "end" else \
                     {"op": "error", "error": f"unknown op {op!r}"}
+                if op == "init" and reply.get("op") == "ready":
+                    self.peer = peer
             except Exception as e:  # noqa: BLE001 - any bad init is answered, the server keeps serving
                 reply = {"op": "error", "error": f"{e.__class__.__name__}: {e}"}
             self.sock.sendto(json.dumps(reply).encode(), peer)

@@ -387,3 +387,21 @@ def test_stalled_receiver_never_blocks_and_the_gaps_are_the_drops(trace):
     assert client.recv(2.0)[1]["seq"] == 10000
     missing = sorted(set(range(10001)) - set(received) - {10000})
     assert missing == dropped and len(missing) == stats["blocks_dropped"]  # the gaps are exactly the drops
+
+
+def test_poll_handles_at_most_max_requests_and_leaves_the_rest_waiting():
+    server = CommandServer(ANY_PORT)
+    dealer = _dealer(server)
+    calls = []
+    try:
+        for i in range(5):
+            dealer.send(f'{{"id": {i}, "cmd": "heartbeat"}}'.encode())
+        deadline = time.monotonic() + 2.0
+        while server._sock.getsockopt(zmq.EVENTS) & zmq.POLLIN == 0 and time.monotonic() < deadline:
+            time.sleep(0.001)
+        time.sleep(0.05)  # all five queued
+        counts = [server.poll(lambda cmd: calls.append(cmd) or {}, max_requests=2) for _ in range(4)]
+        assert counts == [2, 2, 1, 0] and len(calls) == 5
+    finally:
+        dealer.close()
+        server.close()
