@@ -148,12 +148,12 @@ def fit_maps(points: list[PointPulse], n_cyl: int = 4, firing_order=(1, 3, 4, 2)
     speeds = _nodes([p.speed_rpm for p in fit], SPEED_DECIMALS)
     pedals = _nodes([p.pedal for p in fit], PEDAL_DECIMALS)
     index = {}
-    for p in fit:
+    for i, p in enumerate(fit):
         key = (round(p.speed_rpm, SPEED_DECIMALS), round(p.pedal, PEDAL_DECIMALS))
         if key in index:
             raise IdentificationError(f"two fit recordings at {key[0]:g} rpm, pedal {key[1]:g}: "
                                       f"{fit[index[key]].source} and {p.source}")
-        index[key] = fit.index(p)
+        index[key] = i
     missing = [f"{n:g} rpm/pedal {q:g}" for n in speeds for q in pedals if (n, q) not in index]
     if missing or speeds.size < 2 or pedals.size < 2:
         raise IdentificationError(f"the fit recordings do not fill a speed x pedal grid ({speeds.size} speeds x "

@@ -8,6 +8,7 @@ during a run, no message of any kind from the backend for watchdog_s starts a sa
 
 from __future__ import annotations
 
+import json
 import time
 
 from rt_worker import safety
@@ -48,7 +49,7 @@ class Server:
         name = cmd.cmd
         run = self.run
         running = self.sm.state in ("running", "stopping")
-        if name in ("heartbeat",):
+        if name == "heartbeat":
             return {}
         if name == "status":
             out = {"state": self.sm.state}
@@ -127,6 +128,4 @@ class Server:
 
 
 def _jsonable(d):
-    import json
-
     return json.loads(json.dumps(d, default=float))

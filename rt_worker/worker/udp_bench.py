@@ -230,5 +230,5 @@ def main(host: str, port: int, drop_after_ticks: int | None) -> int:
     try:
         server.serve_forever()
     except KeyboardInterrupt:
-        return 0
+        pass
     return 0

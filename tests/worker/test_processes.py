@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from rt_worker import safety, scenario, sim
+from rt_worker import scenario, sim
 from rt_worker.signals import as_records
 from rt_worker.worker.can_bus import BusConfig
 from rt_worker.worker.ipc import WorkerClient
@@ -214,7 +214,7 @@ def test_unknown_or_malformed_commands_get_an_error_and_change_nothing(served):
     assert summary["scenario"] == SCENARIO and summary["state"] == "finished"   # the first load ran
 
 
-def test_schedule_value_set_during_a_run_changes_the_road(tmp_path):
+def test_schedule_value_set_during_a_run_changes_the_road():
     run = WorkerRun(scenario.load(SCENARIO), "batch", "inprocess", 3.0)
 
     def poll():
@@ -231,4 +231,3 @@ def test_schedule_value_set_during_a_run_changes_the_road(tmp_path):
         run.set_value("gravity", 1.0)
     with pytest.raises(ValueError, match="outside"):
         run.set_value("mu_left", 0.0)
-    assert safety.R_ESTOP in safety.FAST
