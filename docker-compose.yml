@@ -1,17 +1,21 @@
-# Lab deployment: the backend (REST/WebSocket console) and the real-time worker, see DESIGN.md §1.
-# Both run the image `til:latest`, built from this repository (no Dockerfile yet: build and tag it
-# yourself until one lands, e.g. `docker build -t til:latest .`).
-# `til serve` comes with the backend issue; the worker serves ZeroMQ commands on 5555 and pushes
-# trace blocks on 5556 (bound to all interfaces inside its container, reachable only on the til network).
+# Lab deployment (DESIGN 1): the backend (REST/WebSocket console, catalog, archives) and the real-time
+# worker as two services from one image (Dockerfile). The backend reaches the worker over ZeroMQ on the
+# compose network; only the console's port 8000 is published. First start: the admin token is written to
+# ./data/admin-token (mode 0600).
 
 services:
   backend:
+    build: .
     image: til:latest
-    command: ["til", "serve"]
+    command: ["til", "serve", "--host", "0.0.0.0", "--data", "/data",
+              "--worker-command-address", "tcp://rt_worker:5555",
+              "--worker-trace-address", "tcp://rt_worker:5556"]
     ports:
       - "8000:8000"
     volumes:
       - ./data:/data
+    depends_on:
+      - rt_worker
     networks:
       - til
 
@@ -19,12 +23,14 @@ services:
     image: til:latest
     command: ["til", "worker", "--serve", "--command-address", "tcp://0.0.0.0:5555",
               "--trace-address", "tcp://0.0.0.0:5556"]
-    # the 4 kHz loop busy-waits on a pinned core and raises its own scheduling priority
+    # the 4 kHz loop busy-waits on a core of its own (cpuset; keep it off the backend's cores with the
+    # backend's own cpuset on a bigger host) and may raise its scheduling priority (SYS_NICE: chrt/SCHED_FIFO)
     cap_add:
       - SYS_NICE
     cpuset: "1"
-    depends_on:
-      - backend
+    ulimits:
+      rtprio: 99
+      memlock: -1
     networks:
       - til
 

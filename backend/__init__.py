@@ -1,4 +1,1 @@
-"""TiL backend (FastAPI): scenarios, runs, MCAP archive, live traces and calibration jobs (DESIGN.md §1).
-
-Not written yet; it comes with the backend issue.
-"""
+"""The TiL backend: FastAPI app, catalog, run archives, live streams (DESIGN 1, 7)."""

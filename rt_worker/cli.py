@@ -27,7 +27,16 @@ def cmd_sim(args) -> int:
     from rt_worker import scenario, sim
 
     sc = scenario.load(args.scenario)
-    result = sim.simulate(sc, cycle_override=args.cycle, duration_s=args.duration, progress=_progress)
+    if args.out:
+        from backend.services.record import record
+
+        if not args.out.endswith(".mcap"):
+            raise ValueError(f"--out {args.out}: the archive is an MCAP file (FILE.mcap)")
+        if args.cycle:
+            sc = sc.model_copy(update={"cycle": args.cycle, "profile": None})
+        _, result = record(sc, args.out, args.duration)
+    else:
+        result = sim.simulate(sc, cycle_override=args.cycle, duration_s=args.duration, progress=_progress)
     if args.plot:
         from rt_worker.plot import plot_run
 
@@ -47,6 +56,8 @@ def cmd_sim(args) -> int:
               f"energy balance error {100 * s['energy_balance_error']:.4f} %")
         if args.plot:
             print(f"  plot: {args.plot}")
+        if args.out:
+            print(f"  archive: {args.out}")
     return 0
 
 
@@ -76,6 +87,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--duration", type=float, help="simulated time [s] (default: the scenario's)")
     s.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     s.add_argument("--plot", metavar="FILE.png", help="draw the run's overview figure")
+    s.add_argument("--out", metavar="FILE.mcap", help="also archive the run at the worker's full rate, in the "
+                                                     "backend's MCAP format (through the worker's loop)")
     s.set_defaults(func=cmd_sim)
     s = sub.add_parser("scenarios", help="list the scenario library")
     s.set_defaults(func=cmd_scenarios)
@@ -86,6 +99,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_bench)
     etp_commands.add_parser(sub)
     worker_commands.add_parser(sub)
+    from backend import serve  # the backend is its own package; `til serve` is one more command of the same CLI
+
+    serve.add_parser(sub)
     return p
 
 

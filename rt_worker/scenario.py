@@ -95,12 +95,31 @@ class Recording(Strict):
     rate_hz: float = Field(default=100.0, gt=0.0, le=4000.0)
 
 
+class InlineCycle(Strict):
+    """A drive cycle carried inside the scenario (the backend sends a user's imported cycle this way, so a
+    worker on another host needs no file of it)."""
+    name: str = Field(min_length=1, max_length=100)
+    time_s: list[float] = Field(min_length=2)
+    speed_kmh: list[float] = Field(min_length=2)
+
+    @model_validator(mode="after")
+    def _valid(self):
+        self.to_cycle()  # DriveCycle's own checks (start at 0, increasing, finite, >= 0)
+        return self
+
+    def to_cycle(self) -> DriveCycle:
+        if len(self.time_s) != len(self.speed_kmh):
+            raise ValueError(f"time_s has {len(self.time_s)} values, speed_kmh {len(self.speed_kmh)}")
+        return DriveCycle(self.name, np.asarray(self.time_s), np.asarray(self.speed_kmh) / 3.6, "inline")
+
+
 class Scenario(Strict):
     name: str
     description: str = ""
     parameter_set: str = "reference"
     overrides: dict[str, float | list] = Field(default_factory=dict)
-    cycle: str | None = Field(default=None, description="drive cycle the driver follows (name or CSV)")
+    cycle: str | InlineCycle | None = Field(default=None, description="drive cycle the driver follows (library "
+                                                                     "name, CSV path, or the samples inline)")
     profile: Profile | None = None
     output_hold: Points | None = Field(default=None, description="output dynos follow [[t_s, w_rad_s]]")
     schedules: Schedules = Field(default_factory=Schedules)
@@ -165,6 +184,8 @@ def _xy(points, scale=1.0):
 def resolve_cycle(sc: Scenario) -> DriveCycle | None:
     if sc.cycle is None:
         return None
+    if isinstance(sc.cycle, InlineCycle):
+        return sc.cycle.to_cycle()  # validated when the scenario was
     try:
         return load_cycle(sc.cycle)
     except (CycleError, OSError) as e:

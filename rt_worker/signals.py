@@ -2,6 +2,10 @@
 with its unit, topic and description. The trace block dtype, the recorder's column indices and later
 the MCAP schemas, rerun entity paths and the API's channel list are all derived from this table.
 
+Topics group channels by what they are and how fast they need recording (the archive keeps a rate per
+topic): `input_dyno` holds what the torque pulse is seen in (air-gap and shaft torque, crank angle),
+`input_dyno_command` what the model commands the drive (mean setpoint, the k_c factors of the maps).
+
 SI units; where a channel is not SI, the unit is in its name (engine_speed_rpm, vehicle_speed_kmh).
 """
 
@@ -28,11 +32,12 @@ SIGNALS = (
     Signal("engine_speed_rpm", "rpm", "engine", "engine (input dyno) speed"),
     Signal("engine_torque_mean_nm", "N m", "engine", "mean engine torque after the lag, before the cut"),
     Signal("torque_cut_nm", "N m", "engine", "torque cut applied on the TCU's request"),
-    Signal("input_torque_setpoint_nm", "N m", "input_dyno", "mean torque setpoint sent to the drive"),
+    Signal("input_torque_setpoint_nm", "N m", "input_dyno_command", "mean torque setpoint sent to the drive"),
     Signal("input_torque_airgap_nm", "N m", "input_dyno", "air-gap torque incl. the pulse"),
     Signal("input_shaft_torque_nm", "N m", "input_dyno", "input shaft torque meter"),
     Signal("crank_angle_rad", "rad", "input_dyno", "crank angle, 0..4 pi"),
-    *[Signal(f"combustion_mod_{j + 1}_nm", "N m", "input_dyno", f"combustion modulation k_c,{j + 1} sent to the drive")
+    *[Signal(f"combustion_mod_{j + 1}_nm", "N m", "input_dyno_command",
+             f"combustion modulation k_c,{j + 1} sent to the drive")
       for j in range(N_KC_MAX)],
     Signal("turbine_speed_rpm", "rpm", "transmission", "turbine speed"),
     Signal("gear", "-", "transmission", "engaged gear (-1 R, 0 N/P)"),

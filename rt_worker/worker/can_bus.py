@@ -247,6 +247,14 @@ class CanNode:
     def stats(self) -> dict:
         return {"sent": self._sent, "received": self._received, "errors": self._errors, "unknown": self._unknown}
 
+    def frames_since(self, n: int) -> tuple[np.ndarray, int]:
+        """(the frames recorded after the first n, the new n): what to publish since the last call. Frames that
+        were overwritten in the ring meanwhile are lost (the ring holds trace_capacity)."""
+        cap = len(self._ring)
+        first = max(n, self._n_trace - cap)
+        idx = np.arange(first, self._n_trace) % cap
+        return self._ring[idx], self._n_trace
+
     @property
     def trace(self) -> np.ndarray:
         """The newest frames seen (up to trace_capacity), oldest first, as a copy (TRACE_DTYPE rows)."""

@@ -8,7 +8,9 @@ The arguments are validated by the pydantic models in COMMANDS before the worker
 a bad request changes nothing.
 
 Trace: multipart [b"trace", header JSON, raw float64 rows] with header {"seq", "n_rows", "t0", "schema",
-"n_channels"}; events: [b"event", JSON].
+"n_channels", "run", "wall_time"}; CAN frames: [b"can", header JSON {"run", "n"}, raw can_bus.TRACE_DTYPE rows];
+events: [b"event", JSON] (with "run" added). "run" is the backend's id for the run (Load's run_id), so a
+receiver never files one run's data under another; wall_time (time.time() at publish) measures live latency.
 
 Why PUSH and not PUB for the trace: the worker must never block on a send AND count what it drops, and the
 receiver must see the gap. A PUB socket at its high-water mark drops silently (zmq_send still succeeds),
@@ -63,6 +65,7 @@ class Load(Command):
     clock: Literal["realtime", "batch"] = "realtime"
     duration_s: float | None = Field(None, gt=0, allow_inf_nan=False)
     bench: Literal["inprocess", "udp"] = "inprocess"
+    run_id: str | None = Field(None, max_length=100)
 
 
 class Start(Command):
@@ -72,6 +75,7 @@ class Start(Command):
 class Stop(Command):
     cmd: ClassVar[str] = "stop"
     reason: str = "operator"
+    user: str | None = None
 
 
 class Estop(Command):
@@ -87,6 +91,7 @@ class Set(Command):
     cmd: ClassVar[str] = "set"
     name: str = Field(min_length=1)
     value: float = Field(allow_inf_nan=False)  # a NaN grade or mu would poison the model state
+    user: str | None = None
 
 
 class Status(Command):
@@ -235,10 +240,18 @@ class TracePublisher:
         self._sock.bind(address)
         self.address = self._sock.getsockopt_string(zmq.LAST_ENDPOINT)
         self._seq = 0
+        self.run_id: str | None = None  # stamped on every block and event (the backend's run id)
         self._blocks_sent = self._blocks_dropped = self._events_sent = self._events_dropped = 0
 
-    def publish_block(self, rows: np.ndarray) -> bool:
-        """Send rows, a float64 (n, N_CHANNELS) view of the trace ring; False when dropped."""
+    @property
+    def next_seq(self) -> int:
+        return self._seq
+
+    def publish_block(self, rows: np.ndarray, wait_s: float = 0.0) -> bool:
+        """Send rows, a float64 (n, N_CHANNELS) view of the trace ring; False when dropped.
+
+        wait_s > 0 (the batch clock, which has no deadline to keep): wait up to that long for room in the queue,
+        so an unpaced run goes at the speed of its receiver instead of dropping blocks."""
         if rows.ndim != 2 or rows.shape[1] != N_CHANNELS or rows.dtype != np.float64:
             raise ValueError(f"a trace block is float64 (n, {N_CHANNELS}), got {rows.dtype} {rows.shape}")
         n = rows.shape[0]
@@ -248,18 +261,35 @@ class TracePublisher:
             "t0": float(rows[0, CH.time_s]) if n else None,
             "schema": SCHEMA_ID,
             "n_channels": N_CHANNELS,
+            "run": self.run_id,
+            "wall_time": time.time(),
         }
         self._seq += 1  # sent or dropped: the gap is what tells the receiver (and the archive) about a drop
         # copy=True (the default) copies the rows into the message now: the ring is overwritten by later ticks
         # while zmq's I/O thread may still be sending. Plain json.dumps (no default=) reuses the cached encoder.
+        if wait_s > 0.0:
+            self._sock.poll(int(wait_s * 1000), zmq.POLLOUT)
         if self._send([b"trace", json.dumps(header).encode(), np.ascontiguousarray(rows)]):
             self._blocks_sent += 1
             return True
         self._blocks_dropped += 1
         return False
 
+    def publish_can(self, frames: np.ndarray) -> bool:
+        """Send CAN frames (can_bus.TRACE_DTYPE rows); False when dropped (counted with the events)."""
+        if not len(frames):
+            return True
+        if self._send([b"can", json.dumps({"run": self.run_id, "n": len(frames)}).encode(),
+                       np.ascontiguousarray(frames)]):
+            self._events_sent += 1
+            return True
+        self._events_dropped += 1
+        return False
+
     def publish_event(self, event: dict) -> bool:
         """Send a state change, alarm or shift event; False when dropped."""
+        if self.run_id is not None and "run" not in event:
+            event = {**event, "run": self.run_id}
         if self._send([b"event", _dumps(event)]):
             self._events_sent += 1
             return True
@@ -336,7 +366,8 @@ class WorkerClient:
         raise TimeoutError(f"no reply from the worker within {self.timeout_s} s")
 
     def recv(self, timeout_s: float) -> tuple[str, dict, np.ndarray | None] | None:
-        """("trace", header, read-only structured TRACE_DTYPE array) or ("event", event, None); None on timeout."""
+        """("trace", header, read-only structured TRACE_DTYPE array), ("can", header, can_bus.TRACE_DTYPE rows)
+        or ("event", event, None); None on timeout."""
         if self._trace is None:
             raise RuntimeError("WorkerClient was made without a trace_address")
         if not self._trace.poll(max(0, int(timeout_s * 1000))):
@@ -344,6 +375,10 @@ class WorkerClient:
         topic, *rest = self._trace.recv_multipart()
         if topic == b"event":
             return "event", json.loads(rest[0]), None
+        if topic == b"can":
+            from rt_worker.worker.can_bus import TRACE_DTYPE as CAN_DTYPE
+
+            return "can", json.loads(rest[0]), np.frombuffer(rest[1], dtype=CAN_DTYPE)
         if topic != b"trace":
             raise ValueError(f"unknown trace topic {topic!r}")
         header, raw = json.loads(rest[0]), rest[1]

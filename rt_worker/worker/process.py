@@ -65,14 +65,20 @@ class Server:
             sc = scenario_mod.load(cmd.scenario) if isinstance(cmd.scenario, str) else \
                 scenario_mod.parse(cmd.scenario, "load")
             can = BusConfig.parse(self.can) if self.can else None
-            # the new run is built before the old one goes: a load that fails leaves the loaded run as it was
-            new = WorkerRun(sc, cmd.clock, cmd.bench, cmd.duration_s, can=can, bench_address=self.bench_address,
-                            publisher=self.trace, machine=self.sm, watchdog_s=self.watchdog_s)
+            # the new run is built before the old one goes: a load that fails leaves the loaded run as it was.
+            # Its events (the "ready" one comes from inside the build) already carry the new run id.
+            old_id, self.trace.run_id = self.trace.run_id, cmd.run_id
+            try:
+                new = WorkerRun(sc, cmd.clock, cmd.bench, cmd.duration_s, can=can, bench_address=self.bench_address,
+                                publisher=self.trace, machine=self.sm, watchdog_s=self.watchdog_s)
+            except BaseException:
+                self.trace.run_id = old_id
+                raise
             if self.run is not None:
                 self.run.close()
             self.run = new
             self.last_summary = None
-            return {"state": self.sm.state, "scenario": sc.name}
+            return {"state": self.sm.state, "scenario": sc.name, "trace_seq": self.trace.next_seq}
         if name == "start":
             if self.sm.state != "ready" or run is None:
                 raise RuntimeError(f"start: state is {self.sm.state}, load a scenario first")
@@ -87,13 +93,15 @@ class Server:
             code = safety.R_STOP if name == "stop" else safety.R_ESTOP
             run.request_stop(code)
             self.trace.publish_event({"type": "operator", "action": name, "reason": cmd.reason,
-                                      "user": getattr(cmd, "user", None), "sim_time_s": run.s.tick * 250e-6,
+                                      "user": cmd.user, "sim_time_s": run.s.tick * 250e-6,
                                       "wall_time": time.time()})
             return {"state": self.sm.state}
         if name == "set":
             if run is None:
                 raise RuntimeError("set: no run loaded")
             run.set_value(cmd.name, cmd.value)
+            self.trace.publish_event({"type": "operator", "action": "set", "name": cmd.name, "value": cmd.value,
+                                      "user": cmd.user, "sim_time_s": run.s.tick * 250e-6, "wall_time": time.time()})
             return {"name": cmd.name, "value": cmd.value}
         if name == "shutdown":
             if running:

@@ -41,6 +41,7 @@ END_STATE = {safety.R_END: "finished", safety.R_STOP: "finished", safety.R_ESTOP
 BLOCK_TICKS = 100          # trace rows per published block (25 ms at 4 kHz)
 TIMING_EVENT_TICKS = 4000  # the lateness histogram's figures go out live once a second
 TEARDOWN_LIMIT_S = 30.0    # a safe stop that has not reached rest by then is a fault
+BATCH_SEND_WAIT_S = 5.0    # batch clock: how long a block waits for the receiver before it is dropped
 SET_RANGES = {"grade_pct": (-40.0, 40.0), "mu_left": (0.01, 1.5), "mu_right": (0.01, 1.5)}  # as the schedules
 
 
@@ -216,6 +217,8 @@ class WorkerRun:
         decim = s.decim
         watchdog_ns = None if self.watchdog_s is None or heartbeat is None else int(self.watchdog_s * 1e9)
         ss = st.s
+        wait_s = 0.0 if realtime else BATCH_SEND_WAIT_S
+        can_seen = 0
         tick = 0
         next_ns = time.perf_counter_ns()
         while True:
@@ -253,7 +256,9 @@ class WorkerRun:
                 s.trace[s.rows] = row
                 s.rows += 1
             if k == BLOCK_TICKS - 1 and pub is not None:
-                pub.publish_block(ring)
+                pub.publish_block(ring, wait_s)
+                frames, can_seen = ecu.frames_since(can_seen)
+                pub.publish_can(frames)
             if ss[safety.S_NEW_TRIPS] != 0.0:
                 self._report_trips(tick)
             if realtime:
@@ -270,7 +275,9 @@ class WorkerRun:
             if tick >= limit_ticks:
                 raise RuntimeError(f"safe stop did not reach rest within {TEARDOWN_LIMIT_S} s")
         if pub is not None and (tick % BLOCK_TICKS):
-            pub.publish_block(ring[: tick % BLOCK_TICKS])
+            pub.publish_block(ring[: tick % BLOCK_TICKS], wait_s)
+        if pub is not None:
+            pub.publish_can(ecu.frames_since(can_seen)[0])
         reason = int(ss[safety.S_REASON])
         end = END_STATE[reason]
         why = self.fault if reason == safety.R_FAULT and self.fault else safety.REASONS[reason]

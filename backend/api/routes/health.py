@@ -1,0 +1,17 @@
+from fastapi import APIRouter, Request
+
+from backend.schemas import Health
+from backend.services.runs import software_version
+
+router = APIRouter(tags=["health"])
+
+
+@router.get("/health", response_model=Health, summary="Liveness of the backend and its worker (no token needed)")
+def health(request: Request) -> Health:
+    m = request.app.state.manager
+    link = m.link
+    active = m.active
+    return Health(status="ok" if link.connected else "degraded", version=software_version(),
+                  worker={"connected": link.connected, "pid": link.pid, "spawned": link.spawn,
+                          "lost_reason": link.lost_reason, "restarts": link.restarts},
+                  active_run=active.id if active else None, live=request.app.state.hub.stats)

@@ -1,0 +1,156 @@
+"""Request and response models of the API (what the OpenAPI documents)."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class Health(BaseModel):
+    status: Literal["ok", "degraded"]
+    version: str
+    worker: dict
+    active_run: str | None
+    live: dict
+
+
+class SignalOut(BaseModel):
+    name: str
+    unit: str
+    topic: str
+    description: str
+
+
+class ParameterSetSummary(BaseModel):
+    name: str
+    sha256: str
+    components: list[str]
+
+
+class ParameterSetOut(ParameterSetSummary):
+    values: dict[str, dict]
+
+
+class CycleSummary(BaseModel):
+    name: str
+    source: Literal["library", "user"]
+    duration_s: float
+    distance_m: float
+    n_samples: int
+
+
+class CycleOut(CycleSummary):
+    time_s: list[float]
+    speed_kmh: list[float]
+
+
+ScenarioRef = int | str | dict
+
+
+class ScenarioIn(Strict):
+    name: str = Field(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.\- ]*$")
+    body: dict = Field(description="the scenario (maps/scenarios/*.yaml as JSON); `schedules` may name a "
+                                   "stored schedule and `cycle` a stored or library cycle")
+
+
+class ScenarioOut(BaseModel):
+    id: int | None = Field(description="catalog id; null for the library (read-only)")
+    name: str
+    source: Literal["library", "user"]
+    description: str
+    body: dict
+    created_by: str | None = None
+    updated_at: datetime | None = None
+
+
+class ValidationOut(BaseModel):
+    valid: Literal[True]
+    name: str
+    parameter_set_sha256: str
+    duration_s: float | None
+    resolved: dict
+
+
+class ScheduleIn(Strict):
+    name: str = Field(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.\- ]*$")
+    body: dict = Field(description="basis (time | distance), mu_left, mu_right, grade_pct: [[x, value], ...]")
+
+
+class ScheduleOut(BaseModel):
+    id: int
+    name: str
+    body: dict
+    created_by: str | None = None
+    updated_at: datetime | None = None
+
+
+class RunIn(Strict):
+    scenario: ScenarioRef = Field(description="a catalog id, a library or stored name (e.g. 'ftp75'), or an "
+                                              "inline scenario object")
+    clock: Literal["realtime", "batch"] = "batch"
+    duration_s: float | None = Field(None, gt=0, le=36000, description="cut the simulated time")
+
+
+class RunOut(BaseModel):
+    id: str
+    scenario_name: str
+    clock: str
+    duration_s: float | None
+    state: str
+    reason: str
+    started_by: str | None
+    stopped_by: str | None
+    created_at: datetime
+    started_at: datetime | None
+    ended_at: datetime | None
+    parameter_set_sha256: str
+    summary: dict | None = None
+    live: dict | None = Field(None, description="sim time, blocks, alarms and timing while the run is active")
+    downloads: dict[str, str] = Field(default_factory=dict)
+
+
+class RunDetail(RunOut):
+    scenario: dict
+
+
+class StopOut(BaseModel):
+    run: str | None
+    effective: bool
+    state: str | None = None
+    detail: str = ""
+
+
+class SetIn(Strict):
+    name: Literal["grade_pct", "mu_left", "mu_right"]
+    value: float = Field(allow_inf_nan=False)
+
+
+class TokenIn(Strict):
+    name: str = Field(min_length=1, max_length=100)
+    role: Literal["viewer", "operator", "admin"]
+
+
+class TokenOut(BaseModel):
+    id: int
+    name: str
+    role: str
+    created_at: datetime
+    created_by: str | None
+    revoked_at: datetime | None
+
+
+class TokenCreated(TokenOut):
+    token: str = Field(description="shown once: only its hash is stored")
+
+
+class ActionOut(BaseModel):
+    user: str
+    action: str
+    detail: dict
+    at: datetime

@@ -1,0 +1,202 @@
+"""Exports of a run archive (backend/services/archive.py): ASAM MDF 4.10 and CSV.
+
+MF4 (`export_mf4`)
+* One channel group per trace topic, acquisition name `/til/<topic>`, its own time master `time` [s]
+  (sim time, exactly tick * 250e-6), float64 channels with the unit and description (as the channel
+  comment) of the signal schema rt_worker/signals.py; group comment "TiL topic <topic> at <rate> Hz".
+* Group `/til/events` (if any): channel `event`, the event as a JSON string, at the event's log time.
+* Group `/til/can` (if any, include_can): frame_id, direction (1 TX, 0 RX seen by the ECU), dlc, data
+  (uint8[8] array channel), at tick * 250e-6. Plain channels, not the ASAM bus-logging format.
+* Header: start time = the archive's start_time_ns (UTC); comment = an HDcomment whose TX names the run
+  and whose common_properties hold the til.run and til.summary metadata records as trees.
+* Memory: the trace is read and appended in windows of sim time (MDF.append for a topic's first
+  window, MDF.extend after); asammdf writes the appended samples to its temporary file, so the trace
+  part stays bounded (measured: the same peak RSS for 60 s and 180 s archives). Events and CAN frames
+  are read whole (an FTP-75's 750k frames: some tens of MB).
+
+CSV (`export_csv`)
+* One header line `time_s,<channel>,...` (channel names carry their units), one row per grid time
+  k * (4000 / rate_hz) ticks from the first to the last sample of the selected topics; a cell holds the
+  channel's exact sample at that tick if its topic has one, else it is empty. Floats are written with
+  repr(), which round-trips float64 exactly (NaN as "nan"). Streamed in windows, never whole in memory.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import json
+import xml.etree.ElementTree as ET
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+from asammdf import MDF, Signal
+
+from backend.services import archive
+from rt_worker.signals import NAMES, by_name
+
+WINDOW_S = 10.0  # sim seconds per read window: ~5 MB of trace at the default rates
+# csv wants Python objects (~50 bytes a cell): a whole 10 s window at 4 kHz would be ~100 MB of them
+CSV_PIECE_ROWS = 8192
+
+
+def _describe(name: str) -> tuple[str, str]:
+    try:
+        s = by_name(name)
+        return s.unit, s.description
+    except KeyError:  # a channel an older schema had
+        return "", ""
+
+
+def _header_comment(meta: dict[str, dict[str, str]], source: str) -> str:
+    root = ET.Element("HDcomment")
+    run = meta.get("til.run", {})
+    ET.SubElement(root, "TX").text = f"TiL run {run.get('run_id', '')} exported from {source}".replace("  ", " ")
+    common = ET.SubElement(root, "common_properties")
+    for name, record in meta.items():
+        tree = ET.SubElement(common, "tree", name=name)
+        for k, v in record.items():
+            ET.SubElement(tree, "e", name=k).text = v
+    return ET.tostring(root, encoding="unicode")
+
+
+def export_mf4(mcap_path, out_path, *, include_can: bool = True, include_events: bool = True,
+               compression: int = 2) -> Path:
+    """MDF 4.10 file at out_path (overwritten). compression as asammdf's save: 0 none, 1 deflate,
+    2 transposed deflate (the default: about half the size of the MCAP archive, ~7 % slower than 0)."""
+    meta = archive.read_metadata(mcap_path)  # NotAnArchiveError for anything else
+    layout = archive.topic_layout(mcap_path)
+    mdf = MDF(version="4.10")
+    try:
+        start_ns = int(meta["til.run"]["start_time_ns"])
+        mdf.header.start_time = datetime.fromtimestamp(start_ns / 1e9, UTC)
+        mdf.header.comment = _header_comment(meta, Path(mcap_path).name)
+        groups: dict[str, int] = {}
+        for window in archive.iter_topics(mcap_path, window_s=WINDOW_S):
+            for topic, a in window.items():
+                names = list(a.dtype.names[1:])
+                if topic not in groups:
+                    sigs = [Signal(np.ascontiguousarray(a[n]), a["time_s"], name=n, unit=_describe(n)[0],
+                                   comment=_describe(n)[1]) for n in names]
+                    rate = layout.get(topic, ("?",))[0]
+                    mdf.append(sigs, acq_name=archive.topic_path(topic), comment=f"TiL topic {topic} at {rate} Hz",
+                               common_timebase=True)
+                    groups[topic] = len(mdf.groups) - 1
+                else:
+                    mdf.extend(groups[topic], [(a["time_s"], None), *[(np.ascontiguousarray(a[n]), None)
+                                                                      for n in names]])
+        if include_events:
+            events = archive.read_events(mcap_path, with_times=True)
+            if events:
+                t = np.array([e[0] for e in events])
+                text = np.array([json.dumps(e[1]).encode() for e in events])
+                mdf.append([Signal(text, t, name="event", comment="TiL event as JSON", encoding="utf-8")],
+                           acq_name=archive.EVENTS_TOPIC, comment="TiL events")
+        if include_can:
+            can = archive.read_can(mcap_path)
+            if len(can):
+                can = can[np.argsort(can["tick"], kind="stable")]
+                t = can["time_s"]
+                mdf.append([Signal(can["frame_id"], t, name="frame_id", comment="CAN arbitration id"),
+                            Signal(can["direction"].astype(np.uint8), t, name="direction",
+                                   comment="1 TX, 0 RX, as seen by the ECU node"),
+                            Signal(can["dlc"], t, name="dlc", comment="data length code"),
+                            Signal(can["data"], t, name="data", comment="payload bytes")],
+                           acq_name=archive.CAN_TOPIC, comment="TiL CAN frames", common_timebase=True)
+        return Path(mdf.save(out_path, overwrite=True, compression=compression))
+    finally:
+        mdf.close()
+
+
+def _select(layout, channels) -> tuple[list[str], dict[str, list[tuple[int, str]]]]:
+    """(column names, {topic: [(column index, channel name)]}); unknown names raise."""
+    where = {n: t for t, (_, names) in layout.items() for n in names}
+    order = {n: i for i, n in enumerate(NAMES)}
+    if channels is None:
+        cols = sorted(where, key=lambda n: (order.get(n, len(order)), n))
+    else:
+        if isinstance(channels, str):
+            channels = [channels]
+        cols = list(dict.fromkeys(c for c in channels if c != "time_s"))
+        unknown = [c for c in cols if c not in where]
+        if unknown:
+            raise ValueError(f"unknown channels {unknown} (the archive has: {', '.join(sorted(where))})")
+    per_topic: dict[str, list[tuple[int, str]]] = {}
+    for i, n in enumerate(cols):
+        per_topic.setdefault(where[n], []).append((i + 1, n))
+    return cols, per_topic
+
+
+@contextlib.contextmanager
+def _text_out(out):
+    if isinstance(out, str | Path):
+        with open(out, "w", newline="", encoding="utf-8") as f:
+            yield f
+    elif isinstance(out, io.TextIOBase):
+        yield out
+    else:  # a binary stream: wrap it, and hand it back unclosed
+        w = io.TextIOWrapper(out, encoding="utf-8", newline="", write_through=True)
+        try:
+            yield w
+        finally:
+            w.flush()
+            w.detach()
+
+
+def export_csv(mcap_path, out_path_or_file, rate_hz: float | None = None, channels=None) -> int:
+    """CSV of the trace on a rate_hz grid (default: the highest rate among the selected topics).
+    Returns the number of data rows."""
+    layout = archive.topic_layout(mcap_path)  # NotAnArchiveError for anything else
+    cols, per_topic = _select(layout, channels)
+    if rate_hz is None:
+        rate_hz = max((layout[t][0] for t in per_topic), default=archive.TICK_HZ)
+    ok = isinstance(rate_hz, int | float) and float(rate_hz).is_integer() and 0 < rate_hz <= archive.TICK_HZ
+    if not ok or archive.TICK_HZ % int(rate_hz):
+        raise ValueError(f"rate_hz {rate_hz!r} does not divide the {archive.TICK_HZ} Hz tick rate")
+    step = archive.TICK_HZ // int(rate_hz)
+    rows = 0
+    with _text_out(out_path_or_file) as f:
+        w = csv.writer(f, lineterminator="\n")
+        w.writerow(["time_s", *cols])
+        if not per_topic:
+            return 0
+        pending = None  # one window of lookahead: a window ends where the next one's first sample starts
+        next_row = None
+        for window in archive.iter_topics(mcap_path, list(per_topic), window_s=WINDOW_S):
+            ticks = {t: np.rint(a["time_s"] / archive.TICK_S).astype(np.int64) for t, a in window.items()}
+            first = min(int(k[0]) for k in ticks.values())
+            if pending is None:
+                next_row = -(-first // step) * step
+            else:
+                rows += _write_rows(w, pending, per_topic, len(cols), next_row, first, step)
+                next_row = -(-first // step) * step
+            pending = (window, ticks)
+        if pending is not None:
+            last = max(int(k[-1]) for k in pending[1].values())
+            rows += _write_rows(w, pending, per_topic, len(cols), next_row, last + 1, step)
+    return rows
+
+
+def _write_rows(w, pending, per_topic, n_cols, lo, hi, step) -> int:
+    """Grid rows lo <= tick < hi (lo a multiple of step) from one window, CSV_PIECE_ROWS at a time."""
+    span = step * CSV_PIECE_ROWS
+    if hi - lo > span:
+        return sum(_write_rows(w, pending, per_topic, n_cols, a, min(hi, a + span), step) for a in range(lo, hi, span))
+    window, ticks = pending
+    grid = np.arange(lo, hi, step, dtype=np.int64)
+    if not len(grid):
+        return 0
+    cells = np.full((len(grid), n_cols + 1), "", dtype=object)
+    cells[:, 0] = (grid * archive.TICK_S).tolist()
+    for topic, columns in per_topic.items():
+        if topic not in window:
+            continue
+        k = ticks[topic]
+        on = (k % step == 0) & (k >= lo) & (k < hi)
+        pos = (k[on] - lo) // step
+        for c, name in columns:
+            cells[pos, c] = window[topic][name][on].tolist()
+    w.writerows(cells.tolist())
+    return len(grid)

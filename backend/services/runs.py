@@ -1,0 +1,295 @@
+"""Runs: one at a time on the worker. The manager creates a run's record, loads and starts it on the worker,
+files everything the worker sends for it (archive, rerun, live view, catalog), and closes it when the worker
+says it ended, or when the worker is lost.
+
+Every message from the worker carries the run id the backend gave at load time; anything else (a late block
+of a run that was already closed, a block of another backend's run) is not filed under the current run.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+import time
+import uuid
+from dataclasses import dataclass, field
+from importlib import metadata as importlib_metadata
+from pathlib import Path
+
+import numpy as np
+
+from backend.db import Database, OperatorAction, RunRow, now
+from backend.services.archive import ArchiveWriter
+from backend.services.rerun_sink import RerunSink
+from backend.services.worker_link import WorkerLink, WorkerUnavailable
+from rt_worker.signals import N_CHANNELS
+
+ACTIVE = ("loading", "ready", "running", "stopping")
+ENDED = ("finished", "aborted", "faulted", "failed")
+
+
+def finite(x):
+    """JSON has no NaN or infinity: the API gives null for them (the worker's summary may hold some)."""
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: finite(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [finite(v) for v in x]
+    return x
+
+
+class Conflict(RuntimeError):
+    """The request is valid but cannot be done in the current state (HTTP 409)."""
+
+
+def software_version() -> str:
+    try:
+        return importlib_metadata.version("til")
+    except importlib_metadata.PackageNotFoundError:
+        return "unknown"
+
+
+@dataclass
+class ActiveRun:
+    id: str
+    dir: Path
+    archive: ArchiveWriter | None = None
+    rerun: RerunSink | None = None
+    pending: list = field(default_factory=list)  # events that came before the archive was open
+    state: str = "loading"
+    sim_time_s: float = 0.0
+    blocks: int = 0
+    alarms: list = field(default_factory=list)
+    last_timing: dict | None = None
+
+
+class RunManager:
+    def __init__(self, db: Database, runs_dir: Path, hub, link_factory, load_timeout_s: float,
+                 archive_rates_hz: dict | None = None, rerun_url: str | None = None):
+        self.db, self.runs_dir, self.hub = db, runs_dir, hub
+        self.load_timeout_s = load_timeout_s
+        self.archive_rates_hz = archive_rates_hz or None
+        self.rerun_url = rerun_url
+        self._lock = threading.RLock()
+        self.active: ActiveRun | None = None
+        self.link: WorkerLink = link_factory(self.on_trace, self.on_lost)
+        self.stats = {"foreign_messages": 0, "trace_errors": 0}
+
+    # -- requests from the API ------------------------------------------------------------------------
+
+    def create(self, name: str, body: dict, clock: str, duration_s: float | None, param_sha: str, user: str) -> RunRow:
+        with self._lock:
+            if self.active is not None:
+                raise Conflict(f"run {self.active.id} is {self.active.state}: one run at a time (stop it first)")
+            if not self.link.connected:
+                raise WorkerUnavailable(self.link.lost_reason or "the worker is not connected")
+            run_id = time.strftime("%Y%m%d-%H%M%S-") + uuid.uuid4().hex[:6]
+            run_dir = self.runs_dir / run_id
+            run_dir.mkdir(parents=True)
+            row = RunRow(id=run_id, scenario_name=name, scenario=body, clock=clock, duration_s=duration_s,
+                         state="loading", parameter_set_sha256=param_sha, started_by=user, archive_dir=str(run_dir))
+            with self.db.sessions() as s:
+                s.add(row)
+                s.flush()  # the run row first: the action refers to it (no ORM relationship orders them)
+                s.add(OperatorAction(run_id=run_id, user=user, action="start", detail={"clock": clock}))
+                s.commit()
+            self.active = ActiveRun(run_id, run_dir)
+        threading.Thread(target=self._load_and_start, args=(row,), name=f"start-{run_id}", daemon=True).start()
+        self.hub.publish_message({"type": "run", "id": run_id, "state": "loading", "scenario": name})
+        return row
+
+    def _load_and_start(self, row: RunRow) -> None:
+        try:
+            reply = self.link.call("load", timeout_s=self.load_timeout_s, scenario=row.scenario, clock=row.clock,
+                                   duration_s=row.duration_s, run_id=row.id)
+            if not reply["ok"]:
+                return self._fail(row.id, f"worker refused the scenario: {reply['error']}")
+            self._open_archive(row, reply["trace_seq"])
+            reply = self.link.call("start", timeout_s=5.0)
+            if not reply["ok"]:
+                return self._fail(row.id, f"worker refused to start: {reply['error']}")
+            self._update(row.id, started_at=now())
+        except WorkerUnavailable as e:
+            self._fail(row.id, str(e))
+        except Exception as e:  # noqa: BLE001 - the run must end in a state, whatever went wrong here
+            self._fail(row.id, f"internal error while starting: {type(e).__name__}: {e}")
+
+    def _open_archive(self, row: RunRow, first_seq: int) -> None:
+        start_ns = time.time_ns()
+        meta = {"run_id": row.id, "scenario_name": row.scenario_name, "scenario": json.dumps(row.scenario),
+                "clock": row.clock, "duration_s": "" if row.duration_s is None else repr(row.duration_s),
+                "parameter_set": str(row.scenario.get("parameter_set", "reference")),
+                "parameter_set_sha256": row.parameter_set_sha256, "software_version": software_version(),
+                "started_by": row.started_by or ""}
+        archive = ArchiveWriter(Path(row.archive_dir) / "run.mcap", meta, self.archive_rates_hz,
+                                start_time_ns=start_ns, first_seq=first_seq)
+        rerun = RerunSink(row.id, Path(row.archive_dir) / "run.rrd", self.rerun_url)
+        with self._lock:
+            run = self.active
+            if run is None or run.id != row.id:  # lost meanwhile
+                archive.close(None, "aborted")
+                rerun.close()
+                return
+            run.archive, run.rerun = archive, rerun
+            for ev in run.pending:
+                archive.write_event(ev)
+                rerun.write_event(ev)
+            run.pending.clear()
+
+    def stop(self, run_id: str, user: str, estop: bool = False) -> dict:
+        with self._lock:
+            run = self.active
+            if run is None or run.id != run_id:
+                raise Conflict(f"run {run_id} is not in progress")
+        return self._stop_call(run_id, user, estop)
+
+    def estop(self, user: str) -> dict:
+        """E-stop whatever runs; a press with nothing running is answered, not refused."""
+        with self._lock:
+            run = self.active
+        if run is None:
+            self._action(None, user, "estop", {"effective": False})
+            return {"run": None, "effective": False, "detail": "no run in progress"}
+        return self._stop_call(run.id, user, True)
+
+    def _stop_call(self, run_id: str, user: str, estop: bool) -> dict:
+        action = "estop" if estop else "stop"
+        reply = self.link.call(action, timeout_s=2.0, reason=f"{action} by {user}", user=user)
+        self._action(run_id, user, action, {"ok": reply["ok"], "error": reply.get("error")})
+        if reply["ok"]:
+            self._update(run_id, stopped_by=user)
+        elif "no run in progress" not in reply.get("error", ""):
+            raise Conflict(reply["error"])
+        return {"run": run_id, "effective": bool(reply["ok"]), "state": reply.get("state"),
+                "detail": reply.get("error") or ("start cancelled" if reply.get("cancelled") else "")}
+
+    def set_value(self, run_id: str, name: str, value: float, user: str) -> dict:
+        with self._lock:
+            run = self.active
+            if run is None or run.id != run_id or run.state not in ("ready", "running"):
+                raise Conflict(f"run {run_id} is not running: values can be changed during a run only")
+        reply = self.link.call("set", timeout_s=2.0, name=name, value=value, user=user)
+        self._action(run_id, user, "set", {"name": name, "value": value, "ok": reply["ok"]})
+        if not reply["ok"]:
+            raise Conflict(reply["error"])
+        return {"name": name, "value": value}
+
+    def live_info(self, run_id: str) -> dict | None:
+        with self._lock:
+            run = self.active
+            if run is None or run.id != run_id:
+                return None
+            return {"sim_time_s": run.sim_time_s, "blocks": run.blocks, "alarms": list(run.alarms),
+                    "timing": run.last_timing}
+
+    # -- from the worker (receiver thread) --------------------------------------------------------------
+
+    def on_trace(self, kind: str, header: dict, data) -> None:
+        with self._lock:
+            run = self.active
+            if run is None or header.get("run") != run.id:
+                if kind != "error":
+                    self.stats["foreign_messages"] += 1
+                else:
+                    self.stats["trace_errors"] += 1
+                return
+            if kind == "trace":
+                rows = np.asarray(data).view(np.float64).reshape(-1, N_CHANNELS)
+                if run.archive is not None:
+                    run.archive.write_block(header["seq"], rows)
+                    run.rerun.write_block(rows)
+                run.blocks += 1
+                if len(rows):
+                    run.sim_time_s = float(rows[-1, 0])
+                self.hub.publish_block(rows, header.get("wall_time", time.time()))
+            elif kind == "can":
+                if run.archive is not None:
+                    run.archive.write_can(data)
+            else:
+                self._on_event(run, header)
+
+    def _on_event(self, run: ActiveRun, ev: dict) -> None:
+        if run.archive is not None:
+            run.archive.write_event(ev)
+            run.rerun.write_event(ev)
+        elif ev.get("type") != "summary":
+            run.pending.append(ev)
+        kind = ev.get("type")
+        if kind == "state":
+            run.state = ev["to"]
+            self._update(run.id, state=ev["to"], reason=ev.get("reason", ""))
+            self.hub.publish_message({"type": "run", "id": run.id, "state": ev["to"], "reason": ev.get("reason")})
+        elif kind == "alarm":
+            run.alarms.append(ev)
+            self.hub.publish_message(ev)
+        elif kind == "timing":
+            run.last_timing = ev
+            self.hub.publish_message(ev)
+        elif kind == "summary":
+            self._close(run, ev.get("summary") or {}, None)
+        else:  # operator actions, worker errors...: wrapped, so a client never takes them for a reply
+            self.hub.publish_message({"type": "event", "event": ev})
+
+    def on_lost(self, reason: str) -> None:
+        with self._lock:
+            run = self.active
+            if run is None:
+                return
+            self._close(run, None, f"{reason} during the run")
+
+    # -- ending ----------------------------------------------------------------------------------------
+
+    def _fail(self, run_id: str, reason: str) -> None:
+        with self._lock:
+            run = self.active
+            if run is not None and run.id == run_id:
+                self._close(run, None, reason, state="failed")
+
+    def _close(self, run: ActiveRun, summary: dict | None, lost_reason: str | None, state: str | None = None) -> None:
+        """End the active run: summary from the worker, or the reason it was lost (then: aborted)."""
+        if lost_reason is not None:
+            state = state or "aborted"
+            ev = {"type": "state", "from": run.state, "to": state, "reason": lost_reason, "wall_time": time.time()}
+        else:
+            state = summary.get("state", run.state)
+            ev = None
+        try:
+            if run.archive is not None:
+                if ev is not None:
+                    run.archive.write_event(ev)
+                run.archive.close(summary, state)
+            if run.rerun is not None:
+                if ev is not None:
+                    run.rerun.write_event(ev)
+                run.rerun.close()
+        finally:
+            self.hub.flush()  # the last, partly filled bucket of the live view
+            self.active = None
+            fields = {"state": state, "ended_at": now(), "summary": finite(summary)}
+            if lost_reason is not None:
+                fields["reason"] = lost_reason
+            self._update(run.id, **fields)
+            self.hub.publish_message({"type": "run", "id": run.id, "state": state,
+                                      "reason": lost_reason or (summary or {}).get("events", [{}])[-1].get("reason")})
+
+    def _update(self, run_id: str, **fields) -> None:
+        with self.db.sessions() as s:
+            row = s.get(RunRow, run_id)
+            if row is None:
+                return
+            for k, v in fields.items():
+                if k == "state" and row.state in ENDED:
+                    continue  # a late state event never reopens an ended run
+                setattr(row, k, v)
+            s.commit()
+
+    def _action(self, run_id: str | None, user: str, action: str, detail: dict) -> None:
+        with self.db.sessions() as s:
+            s.add(OperatorAction(run_id=run_id, user=user, action=action, detail=detail))
+            s.commit()
+
+    def close(self) -> None:
+        self.on_lost("backend shut down")
+        self.link.close()

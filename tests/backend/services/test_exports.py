@@ -1,0 +1,148 @@
+"""MF4 and CSV exports of a run archive read back exactly."""
+
+import csv
+import io
+import json
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import pytest
+from asammdf import MDF
+
+from backend.services import archive, exports
+from rt_worker.signals import CH, N_CHANNELS, NAMES, by_name
+from rt_worker.worker.can_bus import TRACE_DTYPE as CAN_DTYPE
+
+
+def synth_rows(n_ticks):
+    """Worker-like rows (as test_archive's, which importlib mode cannot import): time_s = tick * 250e-6."""
+    rng = np.random.default_rng(3)
+    t = np.arange(1, n_ticks + 1) * 250e-6
+    rows = 10.0 * np.arange(N_CHANNELS) + np.sin(2 * np.pi * 0.4 * t)[:, None] + 0.01 * rng.standard_normal(
+        (n_ticks, N_CHANNELS))
+    rows[:, CH.input_torque_airgap_nm] += 40.0 * (np.sin(2 * np.pi * 1900.0 * t) > 0.5)
+    rows[:, CH.gear] = np.floor(3 * (1 + np.sin(2 * np.pi * 0.7 * t)))
+    rows[::7, CH.schedule_speed_kmh] = np.nan
+    rows[:, CH.time_s] = t
+    return rows
+
+
+def bits_equal(a, b):
+    return a.shape == b.shape and np.array_equal(a.view(np.uint64), b.view(np.uint64))
+
+
+@pytest.fixture
+def arch(tmp_path):
+    """4000 ticks (1 s) at the default rates, blocks 10..14 dropped, plus events and CAN frames."""
+    rows = synth_rows(4000)
+    path = tmp_path / "run.mcap"
+    meta = {"scenario": "synthetic", "run_id": "r7"}
+    with archive.ArchiveWriter(path, meta, start_time_ns=1_700_000_000 * 10**9) as w:
+        for i, k in enumerate(range(0, 4000, 100)):
+            if not 10 <= i < 15:
+                w.write_block(i, rows[k:k + 100])
+        w.write_event({"type": "state", "from": "ready", "to": "running", "sim_time_s": 0.0})
+        frames = np.zeros(50, CAN_DTYPE)
+        frames["tick"] = np.arange(0, 4000, 80)
+        frames["frame_id"] = 0xB0
+        frames["direction"] = 1
+        frames["dlc"] = 8
+        frames["data"] = np.arange(400).reshape(50, 8) % 256
+        w.write_can(frames)
+        w.close(summary={"shifts": 2}, end_state="completed")
+    kept = np.ones(4000, bool)
+    kept[1000:1500] = False
+    return path, rows, kept, frames
+
+
+def test_mf4_reads_back_equal_to_the_archive(arch, tmp_path, monkeypatch):
+    path, rows, kept, frames = arch
+    monkeypatch.setattr(exports, "WINDOW_S", 0.1)  # many windows: MDF.append once, then .extend per window
+    out = exports.export_mf4(path, tmp_path / "run.mf4")
+    topics = archive.read_topics(path)
+    with MDF(out) as mdf:
+        assert mdf.version == "4.10"
+        groups = {g.channel_group.acq_name: i for i, g in enumerate(mdf.groups)}
+        assert set(groups) == {archive.topic_path(t) for t in archive.TOPICS} | {"/til/events", "/til/can"}
+        for topic, a in topics.items():
+            gi = groups[archive.topic_path(topic)]
+            for name in a.dtype.names[1:]:
+                sig = mdf.get(name, group=gi)
+                assert bits_equal(sig.samples, a[name]) and bits_equal(sig.timestamps, a["time_s"]), name
+                assert sig.unit == by_name(name).unit and sig.comment == by_name(name).description
+        ev = mdf.get("event", group=groups["/til/events"])
+        assert [json.loads(s) for s in ev.samples] == archive.read_events(path)
+        assert ev.timestamps[0] == pytest.approx(rows[1500, CH.time_s])  # the gap event first, at its block
+        can = groups["/til/can"]
+        assert np.array_equal(mdf.get("frame_id", group=can).samples, frames["frame_id"])
+        assert np.array_equal(mdf.get("data", group=can).samples, frames["data"])
+        assert bits_equal(mdf.get("dlc", group=can).timestamps, frames["tick"] * 250e-6)
+        comment = ET.fromstring(mdf.header.comment)
+        run = {e.get("name"): e.text for e in comment.find(".//tree[@name='til.run']")}
+        assert run["scenario"] == "synthetic" and run["run_id"] == "r7"
+        summary = {e.get("name"): e.text for e in comment.find(".//tree[@name='til.summary']")}
+        assert json.loads(summary["summary"]) == {"shifts": 2} and summary["end_state"] == "completed"
+        assert mdf.header.start_time.timestamp() == 1_700_000_000
+
+
+def read_csv(text):
+    lines = list(csv.reader(io.StringIO(text)))
+    return lines[0], lines[1:]
+
+
+def test_csv_exact_values_and_empties(arch):
+    path, rows, kept, _ = arch
+    buf = io.StringIO()
+    cols = ["engine_speed_rpm", "vehicle_speed_kmh", "input_torque_airgap_nm", "schedule_speed_kmh"]
+    n = exports.export_csv(path, buf, channels=cols)
+    header, body = read_csv(buf.getvalue())
+    assert header == ["time_s", *cols]
+    assert n == len(body) == 4000  # default: 4 kHz (input_dyno), ticks 1..4000, gap rows included
+    ticks = np.arange(1, 4001)
+    assert [float(r[0]) for r in body] == (ticks * 250e-6).tolist()  # exact, not approx
+    for j, name in enumerate(cols, start=1):
+        rate = archive.DEFAULT_RATES_HZ[by_name(name).topic]
+        has = kept & (ticks % (4000 // rate) == 0)
+        assert [r[j] != "" for r in body] == has.tolist(), name
+        got = np.array([float(r[j]) for r, h in zip(body, has, strict=True) if h])
+        assert bits_equal(got, rows[has, getattr(CH, name)]), name  # repr round-trips, NaN included
+    assert "nan" in {r[4] for r in body}
+
+
+def test_csv_rate_default_channels_and_windows(arch, monkeypatch):
+    path, rows, kept, _ = arch
+    one = io.StringIO()
+    exports.export_csv(path, one, rate_hz=1000)
+    header, body = read_csv(one.getvalue())
+    assert header == ["time_s", *NAMES[1:]]
+    assert len(body) == 1000 and body[0][0] == repr(4 * 250e-6)  # ticks 4, 8, ..., 4000
+    col = header.index("vehicle_speed_kmh")
+    assert sum(r[col] != "" for r in body) == kept[39::40].sum()  # 100 Hz samples outside the gap
+    monkeypatch.setattr(exports, "WINDOW_S", 0.013)  # window edges anywhere: the same text
+    monkeypatch.setattr(exports, "CSV_PIECE_ROWS", 7)
+    many = io.BytesIO()
+    assert exports.export_csv(path, many, rate_hz=1000) == 1000
+    assert many.getvalue().decode() == one.getvalue()
+
+
+def test_csv_to_a_path(arch, tmp_path):
+    path, rows, _, _ = arch
+    exports.export_csv(path, tmp_path / "out.csv", rate_hz=100, channels=["gear"])
+    header, body = read_csv((tmp_path / "out.csv").read_text())
+    assert header == ["time_s", "gear"] and len(body) == 100
+
+
+def test_csv_and_mf4_refuse_bad_arguments_and_foreign_files(arch, tmp_path):
+    path = arch[0]
+    for bad in (3000, 1333.5, 0, 8000):
+        with pytest.raises(ValueError, match="rate_hz"):
+            exports.export_csv(path, io.StringIO(), rate_hz=bad)
+    with pytest.raises(ValueError, match=r"\['nope', 'gears'\]"):
+        exports.export_csv(path, io.StringIO(), channels=["gear", "nope", "gears"])
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"\x89MCAP0\r\n not really")
+    with pytest.raises(archive.NotAnArchiveError):
+        exports.export_csv(junk, tmp_path / "x.csv")
+    with pytest.raises(archive.NotAnArchiveError):
+        exports.export_mf4(junk, tmp_path / "x.mf4")
+    assert not (tmp_path / "x.csv").exists() and not (tmp_path / "x.mf4").exists()
