@@ -8,9 +8,12 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.til-install-stamp
 APT    := DEBIAN_FRONTEND=noninteractive apt-get
 
-.PHONY: run test bench lint venv docker-compose-cli etp-maps
+.PHONY: run ftp75 test bench lint venv docker-compose-cli etp-maps
 
 run: $(STAMP)
+	$(BIN)/til serve --data data
+
+ftp75: $(STAMP)
 	@mkdir -p out
 	$(BIN)/til sim ftp75 --plot out/ftp75.png
 

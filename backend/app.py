@@ -14,6 +14,7 @@ from fastapi.staticfiles import StaticFiles
 from backend import auth
 from backend.api.routes import cycles, health, live, parameter_sets, runs, scenarios, schedules, signals, tokens
 from backend.db import Database
+from backend.schemas import ERRORS
 from backend.services.catalog import BodyError, NotFound
 from backend.services.live import LiveHub
 from backend.services.runs import Conflict, RunManager, software_version
@@ -91,8 +92,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def _no_worker(_: Request, e: WorkerUnavailable):
         return JSONResponse({"detail": f"worker unavailable: {e}"}, status_code=503)
 
-    for r in (health, signals, parameter_sets, cycles, scenarios, schedules, runs, tokens, live):
-        app.include_router(r.router, prefix="/api")
+    app.include_router(health.router, prefix="/api")
+    for r in (signals, parameter_sets, cycles, scenarios, schedules, runs, tokens, live):
+        app.include_router(r.router, prefix="/api", responses=ERRORS)
     if FRONTEND.is_dir():
         app.mount("/", StaticFiles(directory=FRONTEND, html=True), name="frontend")
     return app

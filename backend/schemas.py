@@ -12,6 +12,17 @@ class Strict(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
+class ErrorOut(BaseModel):
+    detail: str | list[dict] = Field(description="what is wrong; for 422 the fields (loc) and messages")
+
+
+ERRORS = {code: {"model": ErrorOut, "description": text} for code, text in {
+    401: "no token, or not a valid one", 403: "the token's role may not do this", 404: "no such resource",
+    409: "not possible in the current state (a run is active, a name is taken)", 413: "request too large",
+    415: "an upload of the wrong type",
+    503: "no worker to run it"}.items()}
+
+
 class Health(BaseModel):
     status: Literal["ok", "degraded"]
     version: str

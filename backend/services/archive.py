@@ -73,18 +73,20 @@ TICK_S = 250e-6
 TICK_NS = 250_000
 CDR_HEADER = b"\x00\x01\x00\x00"  # CDR_LE encapsulation, options 0
 
-# Hz per topic. input_dyno carries the torque pulse (harmonics up to a few hundred Hz at high rpm), so it
-# keeps the full tick rate; what the model commands the drive and the drivetrain at 1 kHz; the slow
-# vehicle/driver/road states at 100 Hz. A topic this table does not name is kept at the full tick rate.
+# Hz per topic. input_dyno (air-gap and shaft torque, crank angle) carries the torque pulse (orders 2/4/6,
+# up to 600 Hz at 6000 rpm), so it keeps the full tick rate; engine speed and the half-shaft torques (shift
+# jerk, driveline oscillation) 500 Hz; clutch/shift states, wheels 200 Hz; what the model commands the drive
+# (a slow mean setpoint and k_c factors) and the vehicle 100 Hz; the road schedule 10 Hz. A topic this
+# table does not name is kept at the full tick rate.
+# Sizes, from the first 302 s of FTP-75 at 4 kHz (the benchmark measures the whole run): these rates
+# 116 kB/s (~217 MB per FTP-75), of which input_dyno alone is 69 kB/s: three float64 channels at 4 kHz are
+# 96 kB/s raw and float64 physics barely compresses (zstd level 3 to 15 changes it by 2 %). All topics at
+# 1 kHz and input_dyno at 4 kHz: 393 MB. COMPACT_RATES_HZ (input_dyno 1 kHz: the pulse only below 500 Hz):
+# under 100 MB.
 DEFAULT_RATES_HZ = {
-    "input_dyno": 4000, "input_dyno_command": 1000, "engine": 1000, "output_dyno": 1000,
-    "transmission": 1000, "wheels": 1000, "vehicle": 100, "road": 100, "driver": 100,
+    "input_dyno": 4000, "engine": 500, "output_dyno": 500, "transmission": 200, "wheels": 200,
+    "input_dyno_command": 100, "vehicle": 100, "driver": 100, "road": 10,
 }
-# Sizes, measured on a full 4 kHz FTP-75 trace from rt_worker.sim (1874 s, no CAN): DEFAULT_RATES_HZ
-# 800 MB (427 kB/s), COMPACT_RATES_HZ 180 MB (96 kB/s). Float64 physics values barely compress (~6.5 of
-# 8 bytes), and each message costs ~28 bytes more (record header, message index), so input_dyno's 4000
-# messages a second are over 40 % of the file. CAN frames at 400/s add ~18 MB per FTP-75. COMPACT fits a
-# 200 MB budget but resolves the torque pulse only below 500 Hz (input_dyno at 1 kHz): a per-run choice.
 COMPACT_RATES_HZ = {
     "input_dyno": 1000, "input_dyno_command": 100, "engine": 200, "output_dyno": 200, "transmission": 200,
     "wheels": 200, "vehicle": 100, "road": 10, "driver": 100,

@@ -57,7 +57,8 @@ def cmd_worker_bench(args) -> int:
 def add_parser(sub) -> None:
     s = sub.add_parser("worker", help="the real-time worker: one scenario standalone, or --serve a backend")
     s.add_argument("--scenario", help="library name or scenario YAML file (standalone)")
-    s.add_argument("--clock", choices=("realtime", "batch"), default="realtime")
+    s.add_argument("--clock", choices=("realtime", "stepped", "batch"), default="realtime",
+                   help="realtime: paced at 250 us; stepped: the same loop unpaced; batch: as fast as possible")
     s.add_argument("--duration", type=float, help="simulated seconds (default: the scenario's)")
     s.add_argument("--bench", choices=("inprocess", "udp"), default="inprocess")
     s.add_argument("--bench-address", help="HOST:PORT of `til bench-server` (default 127.0.0.1:47600)")

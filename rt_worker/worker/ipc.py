@@ -62,7 +62,7 @@ class Command(BaseModel):
 class Load(Command):
     cmd: ClassVar[str] = "load"
     scenario: str | dict
-    clock: Literal["realtime", "batch"] = "realtime"
+    clock: Literal["realtime", "stepped", "batch"] = "realtime"
     duration_s: float | None = Field(None, gt=0, allow_inf_nan=False)
     bench: Literal["inprocess", "udp"] = "inprocess"
     run_id: str | None = Field(None, max_length=100)

@@ -6,9 +6,16 @@ inside the tick) ramps the input torque to zero and brings the output dynos to r
 says why: finished (end of scenario, operator stop), aborted (e-stop, alarm or shutdown limit, watchdog),
 faulted (the bench link failed, or an error in the loop).
 
-The loop per tick, in Python around the numba halves (worker/ticks.py): [pace] -> commands -> watchdog ->
-model half -> ECU CAN frames -> bench (in-process plant, or UDP) -> TCU CAN frames -> finish half -> trace
-ring, block publish, events. The `batch` clock is the same loop without pacing.
+Clocks:
+- `realtime`: the loop per tick, in Python around the numba halves (worker/ticks.py): pace -> commands ->
+  watchdog -> model half -> ECU CAN frames -> bench (in-process plant, or UDP) -> TCU CAN frames -> finish
+  half -> trace ring, block publish, events.
+- `stepped`: the same loop without pacing (the real-time path at full speed: python-can, a command poll
+  every tick).
+- `batch`: as fast as possible. With the in-process bench, a block of ticks at a time in `sim.run_ticks`,
+  the very step `til sim` runs (the CAN link is its cantools-exact model, which the python-can nodes are
+  tested bit-identical to, so no frames go on a bus); commands and the watchdog are seen between blocks
+  (25 ms of simulated time). With the UDP bench, `batch` is `stepped` (the bench answers tick by tick).
 """
 
 from __future__ import annotations
@@ -69,11 +76,12 @@ class WorkerRun:
     def __init__(self, sc, clock: str = "realtime", bench: str = "inprocess", duration_s: float | None = None,
                  can: BusConfig | None = None, bench_address=None, publisher=None, machine: StateMachine | None = None,
                  watchdog_s: float | None = None, udp_timeout_s: float | None = None, max_lost: int = 8):
-        if clock not in ("realtime", "batch"):
-            raise ValueError(f"clock must be realtime or batch, got {clock!r}")
+        if clock not in ("realtime", "stepped", "batch"):
+            raise ValueError(f"clock must be realtime, stepped or batch, got {clock!r}")
         if bench not in ("inprocess", "udp"):
             raise ValueError(f"bench must be inprocess or udp, got {bench!r}")
         self.clock, self.bench_kind = clock, bench
+        self.blockwise = clock == "batch" and bench == "inprocess"
         self.sm = machine or StateMachine()
         self._ev0 = len(self.sm.events)
         self.publisher = publisher
@@ -107,6 +115,8 @@ class WorkerRun:
         self.fault: str | None = None
         self.setup_notes: list[str] = []
         self.wall_s = 0.0
+        # the summary as `til sim` gives it, taken at the scenario's end, before the closing safe stop
+        self._scenario_summary: dict | None = None
         self.sm.to("ready", f"scenario '{sc.name}' loaded, {clock} clock, {bench} bench")
 
     def _warm(self) -> None:
@@ -117,6 +127,10 @@ class WorkerRun:
         ticks.tick_model(s.params.model, ms, s.prog, s.safety, st, 0, b)
         ticks.tick_bench_and_finish(s.params.bench, ps, ms, s.safety, st, b, 0, row, self.ring, 0)
         ticks.tick_finish(ms, s.safety, st, b, 0, row, self.ring, 0)
+        if self.blockwise:
+            can_e, can_t = copy.deepcopy(s.can_e), copy.deepcopy(s.can_t)  # the CAN link model holds state too
+            sim.run_ticks(s.params.model, ms, s.prog, s.params.bench, ps, s.safety, st, can_e, can_t, b, 0, 1, 1,
+                          np.zeros_like(self.ring), 0, row)
         safety.begin(st, safety.R_STOP)  # a numba dispatcher too: its first call would stall a tick
 
     # commands from the backend (any thread-free caller between ticks)
@@ -156,12 +170,14 @@ class WorkerRun:
             raise RuntimeError(f"run: state is {self.sm.state}, not ready")
         self.sm.to("running", "start")
         rt = RealtimeSetup() if self.clock == "realtime" else None
-        t0 = time.perf_counter()
+        t0 = self._t0 = time.perf_counter()
         try:
             if rt:
                 with rt:
                     self.setup_notes = rt.notes
                     self._loop(poll, heartbeat)
+            elif self.blockwise:
+                self._loop_blocks(poll, heartbeat)
             else:
                 self._loop(poll, heartbeat)
         except BaseException as e:  # noqa: BLE001 - any error (or Ctrl-C) in the loop ends with the safe stop
@@ -232,6 +248,7 @@ class WorkerRun:
                     (time.monotonic() - heartbeat()) * 1e9 > watchdog_ns:
                 safety.begin(st, safety.R_WATCHDOG)
             if tick == n_end and ss[safety.S_ACTIVE] == 0.0:
+                self._scenario_summary = s.summary(time.perf_counter() - self._t0)
                 safety.begin(st, safety.R_END)
             ticks.tick_model(mp, ms, prog, sp, st, tick, b)
             ecu.send_due(tick, b.ecu_tx)
@@ -283,9 +300,51 @@ class WorkerRun:
         why = self.fault if reason == safety.R_FAULT and self.fault else safety.REASONS[reason]
         self.sm.to(end, f"{why}; at rest", tick * sim.DT)
 
-    def summary(self) -> dict:
+    def _loop_blocks(self, poll, heartbeat) -> None:
+        """The batch clock with the in-process bench: sim.run_ticks a block at a time (see the docstring)."""
         s = self.s
-        out = s.summary(self.wall_s)
+        mp, bp, prog, sp, st = s.params.model, s.params.bench, s.prog, s.safety, s.safety_state
+        ms, ps, b, row, ring, pub = s.ms, s.ps, s.buf, s.row, self.ring, self.publisher
+        n_end, decim, ss = s.n_ticks, s.decim, st.s
+        limit_ticks = n_end + int(TEARDOWN_LIMIT_S / sim.DT)
+        watchdog_ns = None if self.watchdog_s is None or heartbeat is None else int(self.watchdog_s * 1e9)
+        tick = 0
+        while True:
+            if poll is not None:
+                poll()
+            if watchdog_ns is not None and ss[safety.S_ACTIVE] == 0.0 and \
+                    (time.monotonic() - heartbeat()) * 1e9 > watchdog_ns:
+                safety.begin(st, safety.R_WATCHDOG)
+            if tick == n_end and ss[safety.S_ACTIVE] == 0.0:
+                self._scenario_summary = s.summary(time.perf_counter() - self._t0)
+                safety.begin(st, safety.R_END)
+            n = BLOCK_TICKS if tick >= n_end else min(BLOCK_TICKS, n_end - tick)  # a block ends at the end tick
+            ran, _ = sim.run_ticks(mp, ms, prog, bp, ps, sp, st, s.can_e, s.can_t, b, tick, n, 1, ring, 0, row)
+            keep = np.flatnonzero((np.arange(tick, tick + ran) % decim) == 0)[: s.trace.shape[0] - s.rows]
+            s.trace[s.rows: s.rows + len(keep)] = ring[keep]
+            s.rows += len(keep)
+            if pub is not None:
+                pub.publish_block(ring[:ran], BATCH_SEND_WAIT_S)
+            tick += ran
+            s.tick = tick
+            if ss[safety.S_NEW_TRIPS] != 0.0:
+                self._report_trips(tick - 1)
+            if ss[safety.S_ACTIVE] != 0.0 and self.sm.state == "running":
+                self.sm.to("stopping", safety.REASONS[int(ss[safety.S_REASON])], tick * sim.DT)
+                limit_ticks = tick + int(TEARDOWN_LIMIT_S / sim.DT)
+            if ss[safety.S_DONE] != 0.0:
+                break
+            if tick >= limit_ticks:
+                raise RuntimeError(f"safe stop did not reach rest within {TEARDOWN_LIMIT_S} s")
+        reason = int(ss[safety.S_REASON])
+        self.sm.to(END_STATE[reason], f"{safety.REASONS[reason]}; at rest", tick * sim.DT)
+
+    def summary(self) -> dict:
+        """`til sim`'s summary of the scenario (taken at its end; at the stop for a run stopped before it),
+        plus the worker's own: state, events, timing, CAN, IPC, and the closing safe stop (`teardown`)."""
+        s = self.s
+        out = dict(self._scenario_summary) if self._scenario_summary else s.summary(self.wall_s)
+        out["teardown"] = {"end_sim_time_s": s.tick * sim.DT, "steps": s.tick, "safety": s.safety_report()}
         if self.udp is not None:
             out.update({k: self.bench_report.get(k) for k in ("energy_balance_error", "energy_j", "final_gear")})
         out["state"] = self.sm.state

@@ -96,11 +96,13 @@ def test_batch_ftp75_gives_the_til_sim_summary_and_a_complete_archive(backend, r
         assert json.loads(json.dumps(summary[key])) == json.loads(json.dumps(value)), key
     mcap = Path(backend.settings.runs_dir) / run_id / "run.mcap"
     got = archive.read_topics(mcap)
-    # the model's own 100 Hz recording (til sim's trace) is the archive's vehicle topic, sample for sample
+    # til sim's own recording and the archive's 4 kHz topic agree sample for sample at every recorded time
     tr = run("ftp75").trace
-    n = len(tr)
-    for name in ("vehicle_speed_kmh", "distance_m", "schedule_speed_kmh"):
-        np.testing.assert_array_equal(got["vehicle"][name][:n], tr[name])
+    fast = got["input_dyno"]
+    common, i_ref, i_got = np.intersect1d(tr["time_s"], fast["time_s"], return_indices=True)
+    assert len(common) == len(tr)
+    for name in ("input_torque_airgap_nm", "input_shaft_torque_nm", "crank_angle_rad"):
+        np.testing.assert_array_equal(fast[name][i_got], tr[name][i_ref])
     ticks = summary["timing"]["ticks"]
     assert len(got["input_dyno"]) == ticks  # 4 kHz: every tick the worker ran, teardown included
     assert summary["ipc"]["blocks_dropped"] == 0

@@ -6,6 +6,7 @@ from __future__ import annotations
 import pytest
 import schemathesis
 from hypothesis import HealthCheck, settings
+from schemathesis.checks import not_a_server_error, response_schema_conformance
 
 
 @pytest.fixture(scope="module")
@@ -26,4 +27,6 @@ schema = schemathesis.pytest.from_fixture("api_schema")
 @schema.parametrize()
 @settings(max_examples=20, deadline=None, suppress_health_check=list(HealthCheck))
 def test_no_server_error_anywhere(case, fuzz_backend):
-    case.call_and_validate(headers={"Authorization": f"Bearer {fuzz_backend.fuzz_token}"})
+    # no 5xx, and every documented answer in its documented shape
+    case.call_and_validate(headers={"Authorization": f"Bearer {fuzz_backend.fuzz_token}"},
+                           checks=[not_a_server_error, response_schema_conformance])

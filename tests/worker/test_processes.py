@@ -215,7 +215,7 @@ def test_unknown_or_malformed_commands_get_an_error_and_change_nothing(served):
 
 
 def test_schedule_value_set_during_a_run_changes_the_road():
-    run = WorkerRun(scenario.load(SCENARIO), "batch", "inprocess", 3.0)
+    run = WorkerRun(scenario.load(SCENARIO), "stepped", "inprocess", 3.0)
 
     def poll():
         if run.s.tick == 4000:

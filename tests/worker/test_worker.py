@@ -11,7 +11,7 @@ SCENARIO = "shift-quality"   # tip-in / tip-out: shifts, torque cuts, CAN traffi
 DURATION_S = 10.0
 
 
-def _worker(clock="batch", duration=DURATION_S, sc=None):
+def _worker(clock="stepped", duration=DURATION_S, sc=None):
     run = WorkerRun(sc or scenario.load(SCENARIO), clock, "inprocess", duration)
     try:
         summary = run.run()
@@ -27,14 +27,14 @@ def reference():
 
 @pytest.fixture(scope="module")
 def batch_run():
-    return _worker("batch")
+    return _worker("stepped")  # the real-time loop unpaced: python-can nodes, a command poll every tick
 
 
 def _rows(run, n):
     return as_records(run.s.trace[:n])
 
 
-def test_batch_worker_is_bit_identical_to_til_sim(reference, batch_run):
+def test_stepped_worker_is_bit_identical_to_til_sim(reference, batch_run):
     run, summary = batch_run
     ref = reference.trace
     got = _rows(run, ref.size)
@@ -53,6 +53,40 @@ def test_realtime_clock_gives_the_same_trace_as_batch(batch_run):
         np.testing.assert_array_equal(_rows(rt, n)[name], _rows(run, n)[name], err_msg=name)
     t = summary["timing"]
     assert t["ticks"] >= 8000 and t["p50_us"] is not None and t["max_us"] >= t["p50_us"]
+
+
+class _Blocks:
+    def __init__(self):
+        self.blocks, self.stats = [], {}
+
+    def publish_block(self, rows, wait_s=0.0):
+        self.blocks.append(np.array(rows))
+        return True
+
+    def publish_can(self, frames):
+        return True
+
+    def publish_event(self, ev):
+        return True
+
+
+def test_batch_clock_runs_blocks_of_the_til_sim_step_and_publishes_every_tick(reference, batch_run):
+    stepped, _ = batch_run
+    pub = _Blocks()
+    run = WorkerRun(scenario.load(SCENARIO), "batch", "inprocess", DURATION_S, publisher=pub)
+    try:
+        summary = run.run()
+    finally:
+        run.close()
+    assert run.blockwise and summary["state"] == "finished"
+    ref = reference.trace
+    got = _rows(run, ref.size)
+    for name in ref.dtype.names:
+        np.testing.assert_array_equal(got[name], ref[name], err_msg=name)
+    rows = np.concatenate(pub.blocks)
+    assert len(rows) == summary["timing"]["ticks"] == stepped.s.tick  # every tick, teardown included, once
+    np.testing.assert_array_equal(rows[:, 0], np.arange(1, len(rows) + 1) * sim.DT)
+    assert max(len(b) for b in pub.blocks) == 100
 
 
 def test_state_machine_allows_only_the_documented_paths():
@@ -106,7 +140,7 @@ def test_shutdown_cuts_the_torque_at_once():
 
 def test_estop_takes_effect_on_the_tick_it_arrives():
     sc = scenario.load(SCENARIO)
-    run = WorkerRun(sc, "batch", "inprocess", DURATION_S)
+    run = WorkerRun(sc, "stepped", "inprocess", DURATION_S)
     seen = {}
     rows_at = []
 
@@ -131,7 +165,7 @@ def test_estop_takes_effect_on_the_tick_it_arrives():
 
 
 def test_an_error_in_the_loop_ends_faulted_with_the_torque_cut():
-    run = WorkerRun(scenario.load(SCENARIO), "batch", "inprocess", DURATION_S)
+    run = WorkerRun(scenario.load(SCENARIO), "stepped", "inprocess", DURATION_S)
 
     def poll():
         if run.s.tick == 8000:

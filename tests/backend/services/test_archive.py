@@ -20,6 +20,18 @@ DISCRETE = ("selector", "gear", "gear_request", "shift_phase", "lockup_state", "
             "tire_mode_left", "tire_mode_right", "misfire_cylinder")
 
 
+
+# the rates these tests were written for, pinned so that a change of the product's defaults does not change
+# what they check (the defaults themselves are checked to name every topic)
+TEST_RATES_HZ = {"input_dyno": 4000, "input_dyno_command": 1000, "engine": 1000, "output_dyno": 1000,
+                 "transmission": 1000, "wheels": 1000, "vehicle": 100, "road": 100, "driver": 100}
+
+
+@pytest.fixture(autouse=True)
+def _pinned_rates(monkeypatch):
+    monkeypatch.setattr(archive, "DEFAULT_RATES_HZ", TEST_RATES_HZ)
+
+
 def synth_rows(n_ticks=4000, tick0=1, seed=0):
     """Worker-like rows: time_s = tick * 250e-6, smooth signals + noise, a ~2 kHz torque pulse, states."""
     rng = np.random.default_rng(seed)

@@ -13,6 +13,16 @@ from backend.services import archive, exports
 from rt_worker.signals import CH, N_CHANNELS, NAMES, by_name
 from rt_worker.worker.can_bus import TRACE_DTYPE as CAN_DTYPE
 
+# the rates these tests were written for, pinned so that a change of the product's defaults does not change
+# what they check (the defaults themselves are checked to name every topic)
+TEST_RATES_HZ = {"input_dyno": 4000, "input_dyno_command": 1000, "engine": 1000, "output_dyno": 1000,
+                 "transmission": 1000, "wheels": 1000, "vehicle": 100, "road": 100, "driver": 100}
+
+
+@pytest.fixture(autouse=True)
+def _pinned_rates(monkeypatch):
+    monkeypatch.setattr(archive, "DEFAULT_RATES_HZ", TEST_RATES_HZ)
+
 
 def synth_rows(n_ticks):
     """Worker-like rows (as test_archive's, which importlib mode cannot import): time_s = tick * 250e-6."""
