@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Iterator
 from typing import Annotated
 
-from fastapi import Depends, HTTPException, Request
+from fastapi import Depends, HTTPException, Path, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy.orm import Session
 
@@ -50,3 +50,6 @@ AppSettings = Annotated[Settings, Depends(settings)]
 Viewer = Annotated[auth.Principal, Depends(_role("viewer"))]
 Operator = Annotated[auth.Principal, Depends(_role("operator"))]
 Admin = Annotated[auth.Principal, Depends(_role("admin"))]
+
+# catalog ids: SQL integers (SQLite's are 64-bit signed): a bigger one is a 422, not an overflow in the driver
+Id = Annotated[int, Path(ge=1, le=2**62, description="catalog id")]

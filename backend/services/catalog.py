@@ -67,7 +67,7 @@ def library_body(name: str) -> dict:
 def lookup_scenario(session: Session, ref: int | str) -> tuple[str, dict, int | None]:
     """(name, stored body, catalog id or None for the library) of a catalog id, stored name or library name."""
     if isinstance(ref, int) or (isinstance(ref, str) and ref.isdigit()):
-        row = session.get(ScenarioRow, int(ref))
+        row = session.get(ScenarioRow, int(ref)) if 0 < int(ref) <= 2**62 else None
         if row is None:
             raise NotFound(f"no scenario with id {ref}")
         return row.name, row.body, row.id

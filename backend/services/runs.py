@@ -218,9 +218,14 @@ class RunManager:
             run.pending.append(ev)
         kind = ev.get("type")
         if kind == "state":
-            run.state = ev["to"]
-            self._update(run.id, state=ev["to"], reason=ev.get("reason", ""))
-            self.hub.publish_message({"type": "run", "id": run.id, "state": ev["to"], "reason": ev.get("reason")})
+            # an end state is filed with the summary that follows it (_close): a run is never seen ended
+            # without its summary
+            if ev["to"] not in ENDED:
+                run.state = ev["to"]
+                self._update(run.id, state=ev["to"], reason=ev.get("reason", ""))
+                self.hub.publish_message({"type": "run", "id": run.id, "state": ev["to"], "reason": ev.get("reason")})
+            else:
+                self._update(run.id, reason=ev.get("reason", ""))
         elif kind == "alarm":
             run.alarms.append(ev)
             self.hub.publish_message(ev)

@@ -112,7 +112,9 @@ def test_batch_ftp75_gives_the_til_sim_summary_and_a_complete_archive(backend, r
     rerun_ok("rrd", "verify", str(mcap.with_suffix(".rrd")))
 
 
-async def _watch(url: str, token: str, channels: list[str], until_state: str, timeout_s: float):
+async def _watch(url: str, token: str, channels: list[str], until_state: str, timeout_s: float, run: dict):
+    """Frames and messages until the run whose id lands in run["id"] reaches until_state (a new subscriber is
+    first told the latest run state, which may be an earlier run's)."""
     frames, messages = [], []
     async with websockets.connect(f"{url}?token={token}", max_size=1 << 22) as ws:
         await ws.send(json.dumps({"type": "subscribe", "channels": channels, "points_per_s": 100}))
@@ -126,7 +128,8 @@ async def _watch(url: str, token: str, channels: list[str], until_state: str, ti
                 frames.append(msg)
             else:
                 messages.append(json.loads(msg))
-                if messages[-1].get("type") == "run" and messages[-1].get("state") == until_state:
+                m = messages[-1]
+                if m.get("type") == "run" and m.get("id") == run.get("id") and m.get("state") == until_state:
                     break
     return frames, messages
 
@@ -146,12 +149,15 @@ def test_realtime_run_streams_live_and_archives_exactly_what_the_worker_produced
     duration = 4.0
 
     async def go():
-        watcher = asyncio.create_task(_watch(backend.ws_url, backend.admin_token, channels, "finished", 120))
+        started = {}
+        watcher = asyncio.create_task(_watch(backend.ws_url, backend.admin_token, channels, "finished", 120,
+                                             started))
         await asyncio.sleep(0.5)  # subscribed before the run starts
         r = await asyncio.to_thread(c.post, "/api/runs", json={"scenario": "ftp75", "clock": "realtime",
                                                               "duration_s": duration})
         assert r.status_code == 201, r.text
-        return r.json()["id"], await watcher
+        started["id"] = r.json()["id"]
+        return started["id"], await watcher
 
     run_id, (frames, messages) = asyncio.run(go())
     done = backend.wait_run(run_id, timeout_s=60)

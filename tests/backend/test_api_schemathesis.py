@@ -1,32 +1,24 @@
-"""A schemathesis run over the OpenAPI: whatever it generates, the server answers without a 5xx and as the
-schema says. Against the real app with a real worker (a fuzzed request that happens to start a run runs)."""
+"""A schemathesis run over the OpenAPI (its own CLI, as a lab's CI would run it): whatever it generates, the
+server answers without a 5xx and in the shape the schema documents. Against the real app with a real worker
+(a fuzzed request that happens to start a run runs)."""
 
 from __future__ import annotations
 
-import pytest
-import schemathesis
-from hypothesis import HealthCheck, settings
-from schemathesis.checks import not_a_server_error, response_schema_conformance
+import subprocess
+import sys
+from pathlib import Path
+
+SCHEMATHESIS = str(Path(sys.executable).parent / "schemathesis")
 
 
-@pytest.fixture(scope="module")
-def fuzz_backend(backend_factory):
+def test_no_server_error_anywhere(backend_factory, tmp_path):
     b = backend_factory()
-    b.fuzz_token = b.token("admin", "schemathesis")  # not the bootstrap token: a fuzzed revoke of id 1 is harmless
-    return b
-
-
-@pytest.fixture(scope="module")
-def api_schema(fuzz_backend):
-    return schemathesis.openapi.from_url(f"{fuzz_backend.url}/openapi.json")
-
-
-schema = schemathesis.pytest.from_fixture("api_schema")
-
-
-@schema.parametrize()
-@settings(max_examples=20, deadline=None, suppress_health_check=list(HealthCheck))
-def test_no_server_error_anywhere(case, fuzz_backend):
-    # no 5xx, and every documented answer in its documented shape
-    case.call_and_validate(headers={"Authorization": f"Bearer {fuzz_backend.fuzz_token}"},
-                           checks=[not_a_server_error, response_schema_conformance])
+    token = b.token("admin", "schemathesis")  # not the bootstrap token: a fuzzed revoke of id 1 is harmless
+    p = subprocess.run(
+        [SCHEMATHESIS, "run", f"{b.url}/openapi.json", "--checks", "not_a_server_error,response_schema_conformance",
+         "--header", f"Authorization: Bearer {token}", "--max-examples", "25", "--seed", "1",
+         "--report", "junit", "--report-dir", str(tmp_path), "--workers", "1"],
+        capture_output=True, text=True, timeout=900, cwd=tmp_path)
+    out = p.stdout + p.stderr
+    assert p.returncode == 0, out[-6000:]
+    assert "No issues found" in out or "passed" in out, out[-3000:]

@@ -136,7 +136,7 @@ def _export(path: Path, write) -> None:
     """Exports are made once, on first request, under a temporary name: a failed one leaves nothing."""
     if path.exists():
         return
-    tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
+    tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")  # the suffix stays: asammdf would add its own
     try:
         write(tmp)
     except BaseException as e:

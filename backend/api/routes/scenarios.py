@@ -1,7 +1,7 @@
 from fastapi import APIRouter, HTTPException
 from sqlalchemy import select
 
-from backend.api.deps import DB, Operator, Viewer
+from backend.api.deps import DB, Id, Operator, Viewer
 from backend.db import ScenarioRow, now
 from backend.schemas import ScenarioIn, ScenarioOut, ValidationOut
 from backend.services import catalog
@@ -66,7 +66,7 @@ def create_scenario(item: ScenarioIn, db: DB, who: Operator) -> ScenarioOut:
 
 
 @router.put("/{sid}", response_model=ScenarioOut, summary="Replace a stored scenario")
-def update_scenario(sid: int, item: ScenarioIn, db: DB, _: Operator) -> ScenarioOut:
+def update_scenario(sid: Id, item: ScenarioIn, db: DB, _: Operator) -> ScenarioOut:
     row = db.get(ScenarioRow, sid)
     if row is None:
         raise HTTPException(404, f"no stored scenario with id {sid}")
@@ -80,7 +80,7 @@ def update_scenario(sid: int, item: ScenarioIn, db: DB, _: Operator) -> Scenario
 
 
 @router.delete("/{sid}", status_code=204, summary="Delete a stored scenario (its runs keep their copy)")
-def delete_scenario(sid: int, db: DB, _: Operator) -> None:
+def delete_scenario(sid: Id, db: DB, _: Operator) -> None:
     row = db.get(ScenarioRow, sid)
     if row is None:
         raise HTTPException(404, f"no stored scenario with id {sid}")

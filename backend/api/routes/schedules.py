@@ -1,7 +1,7 @@
 from fastapi import APIRouter, HTTPException
 from sqlalchemy import select
 
-from backend.api.deps import DB, Operator, Viewer
+from backend.api.deps import DB, Id, Operator, Viewer
 from backend.db import ScheduleRow, now
 from backend.schemas import ScheduleIn, ScheduleOut
 from backend.services import catalog
@@ -20,7 +20,7 @@ def list_schedules(db: DB, _: Viewer) -> list[ScheduleOut]:
 
 
 @router.get("/{sid}", response_model=ScheduleOut)
-def get_schedule(sid: int, db: DB, _: Viewer) -> ScheduleOut:
+def get_schedule(sid: Id, db: DB, _: Viewer) -> ScheduleOut:
     row = db.get(ScheduleRow, sid)
     if row is None:
         raise HTTPException(404, f"no schedule with id {sid}")
@@ -40,7 +40,7 @@ def create_schedule(item: ScheduleIn, db: DB, who: Operator) -> ScheduleOut:
 
 
 @router.put("/{sid}", response_model=ScheduleOut, summary="Replace a schedule (scenarios that name it follow)")
-def update_schedule(sid: int, item: ScheduleIn, db: DB, _: Operator) -> ScheduleOut:
+def update_schedule(sid: Id, item: ScheduleIn, db: DB, _: Operator) -> ScheduleOut:
     row = db.get(ScheduleRow, sid)
     if row is None:
         raise HTTPException(404, f"no schedule with id {sid}")
@@ -53,7 +53,7 @@ def update_schedule(sid: int, item: ScheduleIn, db: DB, _: Operator) -> Schedule
 
 
 @router.delete("/{sid}", status_code=204)
-def delete_schedule(sid: int, db: DB, _: Operator) -> None:
+def delete_schedule(sid: Id, db: DB, _: Operator) -> None:
     row = db.get(ScheduleRow, sid)
     if row is None:
         raise HTTPException(404, f"no schedule with id {sid}")

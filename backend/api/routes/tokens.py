@@ -2,7 +2,7 @@ from fastapi import APIRouter, HTTPException
 from sqlalchemy import select
 
 from backend import auth
-from backend.api.deps import DB, Admin
+from backend.api.deps import DB, Admin, Id
 from backend.db import Token
 from backend.schemas import TokenCreated, TokenIn, TokenOut
 
@@ -21,7 +21,7 @@ def list_tokens(db: DB, _: Admin) -> list[Token]:
 
 
 @router.delete("/{token_id}", response_model=TokenOut, summary="Revoke a token")
-def revoke_token(token_id: int, db: DB, _: Admin) -> Token:
+def revoke_token(token_id: Id, db: DB, _: Admin) -> Token:
     row = auth.revoke(db, token_id)
     if row is None:
         raise HTTPException(404, f"no token {token_id}")
