@@ -6,18 +6,19 @@ PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.til-install-stamp
+NPM_STAMP := frontend/node_modules/.til-npm-stamp
 APT    := DEBIAN_FRONTEND=noninteractive apt-get
 
-.PHONY: run ftp75 test bench lint venv docker-compose-cli etp-maps
+.PHONY: run ftp75 test bench lint venv docker-compose-cli chromium etp-maps
 
-run: $(STAMP)
+run: $(STAMP) $(NPM_STAMP)
 	$(BIN)/til serve --data data
 
 ftp75: $(STAMP)
 	@mkdir -p out
 	$(BIN)/til sim ftp75 --plot out/ftp75.png
 
-test: $(STAMP) docker-compose-cli
+test: $(STAMP) $(NPM_STAMP) docker-compose-cli chromium
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
 
@@ -52,6 +53,20 @@ $(BIN)/pip:
 $(STAMP): pyproject.toml | $(BIN)/pip
 	$(BIN)/pip install -e '.[dev]'
 	@touch $@
+
+# the console's npm packages (uPlot), exactly as package-lock.json pins them
+$(NPM_STAMP): frontend/package.json frontend/package-lock.json
+	cd frontend && npm ci --no-audit --no-fund
+	@touch $@
+
+# the browser tests drive Debian's Chromium through Playwright (never `playwright install`: it downloads)
+chromium:
+	@command -v chromium >/dev/null 2>&1 || { \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
+	    $(APT) install -y chromium >/dev/null || { $(APT) update >/dev/null && $(APT) install -y chromium >/dev/null; }; \
+	  else \
+	    echo "note: chromium not found and not root; the browser tests will fail (apt-get install -y chromium)"; \
+	  fi; }
 
 # docker-compose validates docker-compose.yml in tests/test_repo.py (skipped when it is absent).
 # Install it when we are root on Debian; otherwise say so and carry on.

@@ -95,6 +95,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(health.router, prefix="/api")
     for r in (signals, parameter_sets, cycles, scenarios, schedules, runs, tokens, live):
         app.include_router(r.router, prefix="/api", responses=ERRORS)
+    app.include_router(tokens.me_router, prefix="/api", responses=ERRORS)
+    vendor = FRONTEND / "node_modules"
+    if vendor.is_dir():  # npm packages the console uses (uPlot), installed by `npm ci` (the Makefile does it)
+        app.mount("/vendor", StaticFiles(directory=vendor), name="vendor")
     if FRONTEND.is_dir():
         app.mount("/", StaticFiles(directory=FRONTEND, html=True), name="frontend")
     return app

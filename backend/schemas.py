@@ -142,6 +142,11 @@ class SetIn(Strict):
     value: float = Field(allow_inf_nan=False)
 
 
+class Me(BaseModel):
+    name: str
+    role: Literal["viewer", "operator", "admin"]
+
+
 class TokenIn(Strict):
     name: str = Field(min_length=1, max_length=100)
     role: Literal["viewer", "operator", "admin"]

@@ -4,6 +4,19 @@ import hashlib
 import os
 from pathlib import Path
 
+# Modules with no numba code whose names no numba code reads (the njit code lives in model/, bench/,
+# safety.py, sim.py, worker/ticks.py; constants come from signals.py, params, the components). Editing these
+# must not recompile the step: the suite and every worker process would spend minutes on it.
+_PURE_PYTHON_DIRS = ("analysis", "etp", "worker")
+_PURE_PYTHON_FILES = ("cli.py", "benchmark.py", "plot.py", "cycles.py", "scenario.py")
+_NUMBA_IN_PURE_DIRS = ("worker/ticks.py",)
+
+
+def _pure_python(rel: Path) -> bool:
+    if rel.as_posix() in _NUMBA_IN_PURE_DIRS:
+        return False
+    return rel.parts[0] in _PURE_PYTHON_DIRS or rel.as_posix() in _PURE_PYTHON_FILES
+
 
 def _numba_cache_dir() -> str:
     """numba's on-disk cache checks only the file of the cached function, not the files of the
@@ -12,6 +25,8 @@ def _numba_cache_dir() -> str:
     root = Path(__file__).resolve().parent
     h = hashlib.sha256()
     for p in sorted(root.rglob("*.py")):
+        if _pure_python(p.relative_to(root)):
+            continue
         h.update(str(p.relative_to(root)).encode())
         h.update(p.read_bytes())
     base = Path(os.environ.get("TIL_CACHE_DIR", Path.home() / ".cache" / "til"))

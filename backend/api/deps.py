@@ -28,9 +28,11 @@ def manager(request: Request) -> RunManager:
     return request.app.state.manager
 
 
-def principal(session: Annotated[Session, Depends(db_session)],
+def principal(request: Request, session: Annotated[Session, Depends(db_session)],
               creds: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]) -> auth.Principal:
-    who = auth.lookup(session, creds.credentials if creds else None)
+    # a download link opened by a browser or the rerun viewer cannot send a header: GETs take ?token= too
+    token = creds.credentials if creds else (request.query_params.get("token") if request.method == "GET" else None)
+    who = auth.lookup(session, token)
     if who is None:
         raise HTTPException(401, "a valid bearer token is needed", headers={"WWW-Authenticate": "Bearer"})
     return who

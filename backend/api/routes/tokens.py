@@ -2,11 +2,17 @@ from fastapi import APIRouter, HTTPException
 from sqlalchemy import select
 
 from backend import auth
-from backend.api.deps import DB, Admin, Id
+from backend.api.deps import DB, Admin, Id, Viewer
 from backend.db import Token
-from backend.schemas import TokenCreated, TokenIn, TokenOut
+from backend.schemas import Me, TokenCreated, TokenIn, TokenOut
 
 router = APIRouter(prefix="/tokens", tags=["tokens"])
+me_router = APIRouter(tags=["tokens"])
+
+
+@me_router.get("/me", response_model=Me, summary="Who this token is: name and role (what the console may offer)")
+def me(who: Viewer) -> Me:
+    return Me(name=who.name, role=who.role)
 
 
 @router.post("", response_model=TokenCreated, status_code=201, summary="Make a token (shown once)")
