@@ -1,12 +1,19 @@
 # One image for both services (docker-compose.yml): the backend (`til serve`) and the RT worker.
+FROM node:20-slim AS console
+WORKDIR /frontend
+COPY frontend/package.json frontend/package-lock.json ./
+RUN npm ci --no-audit --no-fund
+
 FROM python:3.11-slim
 WORKDIR /app
 COPY pyproject.toml README.md ./
 COPY rt_worker rt_worker
 COPY backend backend
 COPY frontend frontend
+COPY --from=console /frontend/node_modules frontend/node_modules
 COPY maps maps
-RUN pip install --no-cache-dir . && useradd --create-home til
+# editable: the package finds maps/ and frontend/ beside itself, as in a checkout
+RUN pip install --no-cache-dir -e . && useradd --create-home til
 USER til
 # the numba cache lives in the image user's home; the first load of a run compiles once per container
 ENV TIL_CACHE_DIR=/home/til/.cache/til

@@ -12,9 +12,21 @@ from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 
 from backend import auth
-from backend.api.routes import cycles, health, live, parameter_sets, runs, scenarios, schedules, signals, tokens
+from backend.api.routes import (
+    calibrations,
+    cycles,
+    health,
+    live,
+    parameter_sets,
+    runs,
+    scenarios,
+    schedules,
+    signals,
+    tokens,
+)
 from backend.db import Database
 from backend.schemas import ERRORS
+from backend.services.calibration import CalibrationManager
 from backend.services.catalog import BodyError, NotFound
 from backend.services.live import LiveHub
 from backend.services.runs import Conflict, RunManager, software_version
@@ -55,10 +67,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         manager = RunManager(db, settings.runs_dir, hub, link, settings.load_timeout_s, settings.archive_rates_hz,
                              rerun_server.url if rerun_server else None)
         app.state.settings, app.state.db, app.state.hub, app.state.manager = settings, db, hub, manager
+        app.state.calibrations = CalibrationManager(db, settings.calibration_workers, settings.calibration_cluster)
         await asyncio.to_thread(manager.link.start)  # spawning and greeting the worker takes a moment
         try:
             yield
         finally:
+            app.state.calibrations.close()
             await asyncio.to_thread(manager.close)
             if rerun_server is not None:
                 rerun_server.close()
@@ -93,7 +107,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         return JSONResponse({"detail": f"worker unavailable: {e}"}, status_code=503)
 
     app.include_router(health.router, prefix="/api")
-    for r in (signals, parameter_sets, cycles, scenarios, schedules, runs, tokens, live):
+    for r in (signals, parameter_sets, cycles, scenarios, schedules, runs, calibrations, tokens, live):
         app.include_router(r.router, prefix="/api", responses=ERRORS)
     app.include_router(tokens.me_router, prefix="/api", responses=ERRORS)
     vendor = FRONTEND / "node_modules"

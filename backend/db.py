@@ -95,6 +95,22 @@ class RunRow(Base):
     archive_dir: Mapped[str] = mapped_column(String(500), default="")
 
 
+class CalibrationRow(Base):
+    __tablename__ = "calibrations"
+    id: Mapped[str] = mapped_column(String(32), primary_key=True)
+    kind: Mapped[str] = mapped_column(String(32), default="torque-cut")
+    request: Mapped[dict] = mapped_column(JSON)
+    state: Mapped[str] = mapped_column(String(16), index=True)  # queued running finished failed cancelled
+    progress: Mapped[dict] = mapped_column(JSON, default=dict)
+    error: Mapped[str] = mapped_column(String(2000), default="")
+    result: Mapped[dict | None] = mapped_column(JSON, nullable=True)
+    created_by: Mapped[str | None] = mapped_column(String(100), nullable=True)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=now, index=True)
+    ended_at: Mapped[datetime | None] = mapped_column(UTCDateTime(), nullable=True)
+    applied_at: Mapped[datetime | None] = mapped_column(UTCDateTime(), nullable=True)
+    applied_by: Mapped[str | None] = mapped_column(String(100), nullable=True)
+
+
 class OperatorAction(Base):
     """Who did what to which run (the MCAP's events channel has them too, with the sim time)."""
     __tablename__ = "operator_actions"

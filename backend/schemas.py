@@ -5,7 +5,7 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 
 class Strict(BaseModel):
@@ -170,3 +170,36 @@ class ActionOut(BaseModel):
     action: str
     detail: dict
     at: datetime
+
+
+SHIFTS = Literal["1-2", "2-3", "3-4", "4-5", "5-6"]
+
+
+class CalibrationIn(Strict):
+    pedals: list[float] | None = Field(None, min_length=1, max_length=10,
+                                       description="pedal positions 0..1 (default: the table's breakpoints)")
+    shifts: list[SHIFTS] | None = Field(None, min_length=1, description="upshifts (default: all five)")
+    parameter_set: str = Field("reference", pattern=r"^[A-Za-z0-9_.\-]+$", max_length=100)
+
+    @field_validator("pedals")
+    @classmethod
+    def _pedals(cls, v):
+        if v is not None and (any(not 0.0 < p <= 1.0 for p in v) or len(set(v)) != len(v)):
+            raise ValueError("pedals: distinct values in (0, 1]")
+        return sorted(v) if v is not None else v
+
+
+class CalibrationOut(BaseModel):
+    id: str
+    kind: str
+    request: dict
+    state: Literal["queued", "running", "finished", "failed", "cancelled"]
+    progress: dict
+    error: str
+    result: dict | None
+    applied: bool
+    applied_at: datetime | None
+    applied_by: str | None
+    created_by: str | None
+    created_at: datetime
+    ended_at: datetime | None

@@ -29,6 +29,8 @@ class Settings(BaseSettings):
     rerun_port: int = Field(0, ge=0, le=65535)
     max_upload_bytes: int = Field(5_000_000, gt=0)
     archive_rates_hz: dict[str, float] = Field(default_factory=dict, description="per-topic MCAP rates")
+    calibration_workers: int | None = Field(None, ge=1, le=256, description="local processes (default: cores)")
+    calibration_cluster: str | None = Field(None, description="a Dask scheduler address for calibrations")
 
     @property
     def database(self) -> str:

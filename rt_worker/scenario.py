@@ -92,7 +92,22 @@ class Initial(Strict):
 
 
 class Recording(Strict):
-    rate_hz: float = Field(default=100.0, gt=0.0, le=4000.0)
+    rate_hz: float = Field(default=100.0, gt=0.0, le=4000.0, description="til sim's trace")
+    archive_hz: dict[str, int] = Field(default_factory=dict, description="run archive rates per signal topic "
+                                       "(over the backend's defaults), each dividing the 4 kHz tick rate")
+
+    @field_validator("archive_hz")
+    @classmethod
+    def _rates(cls, v: dict[str, int]):
+        from rt_worker.signals import SIGNALS
+
+        topics = {s.topic for s in SIGNALS} - {"clock"}
+        for topic, hz in v.items():
+            if topic not in topics:
+                raise ValueError(f"unknown topic '{topic}' (topics: {', '.join(sorted(topics))})")
+            if hz <= 0 or 4000 % hz:
+                raise ValueError(f"{topic}: {hz} Hz does not divide the 4000 Hz tick rate")
+        return v
 
 
 class InlineCycle(Strict):

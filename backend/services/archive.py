@@ -73,18 +73,18 @@ TICK_S = 250e-6
 TICK_NS = 250_000
 CDR_HEADER = b"\x00\x01\x00\x00"  # CDR_LE encapsulation, options 0
 
-# Hz per topic. input_dyno (air-gap and shaft torque, crank angle) carries the torque pulse (orders 2/4/6,
-# up to 600 Hz at 6000 rpm), so it keeps the full tick rate; engine speed and the half-shaft torques (shift
-# jerk, driveline oscillation) 500 Hz; clutch/shift states, wheels 200 Hz; what the model commands the drive
-# (a slow mean setpoint and k_c factors) and the vehicle 100 Hz; the road schedule 10 Hz. A topic this
-# table does not name is kept at the full tick rate.
-# Sizes, from the first 302 s of FTP-75 at 4 kHz (the benchmark measures the whole run): these rates
-# 116 kB/s (~217 MB per FTP-75), of which input_dyno alone is 69 kB/s: three float64 channels at 4 kHz are
-# 96 kB/s raw and float64 physics barely compresses (zstd level 3 to 15 changes it by 2 %). All topics at
-# 1 kHz and input_dyno at 4 kHz: 393 MB. COMPACT_RATES_HZ (input_dyno 1 kHz: the pulse only below 500 Hz):
-# under 100 MB.
+# Hz per topic, for long cycles (a full FTP-75 ~190 MB): input_dyno (air-gap and shaft torque, crank angle)
+# carries the torque pulse (orders 2/4/6, up to 600 Hz at 6000 rpm), so it keeps the full tick rate; engine
+# speed and the half-shaft torques 250 Hz; shift states, wheels, what the model commands the drive (a slow
+# mean setpoint and the k_c factors) and the vehicle 100 Hz; the road schedule 10 Hz. A scenario asks for
+# more where it needs it (`recording.archive_hz`, e.g. 1 kHz half-shaft torques for shift quality). A topic
+# this table does not name is kept at the full tick rate.
+# Sizes (`til backend-bench`, whole FTP-75): with engine/output_dyno at 500 Hz and transmission/wheels at
+# 200 Hz, 221 MB; input_dyno alone is ~130 MB of it: three float64 channels at 4 kHz are 96 kB/s raw and
+# float64 physics barely compresses (zstd level 3 to 15 changes it by 2 %). All topics at 1 kHz and
+# input_dyno at 4 kHz: ~390 MB. COMPACT_RATES_HZ (input_dyno 1 kHz: the pulse only below 500 Hz): < 100 MB.
 DEFAULT_RATES_HZ = {
-    "input_dyno": 4000, "engine": 500, "output_dyno": 500, "transmission": 200, "wheels": 200,
+    "input_dyno": 4000, "engine": 250, "output_dyno": 250, "transmission": 100, "wheels": 100,
     "input_dyno_command": 100, "vehicle": 100, "driver": 100, "road": 10,
 }
 COMPACT_RATES_HZ = {

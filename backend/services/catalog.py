@@ -9,6 +9,9 @@ not the client's to read.
 
 from __future__ import annotations
 
+import copy
+import functools
+
 import yaml
 from pydantic import ValidationError
 from sqlalchemy import select
@@ -50,7 +53,7 @@ def cycle_names(session: Session) -> list[str]:
 def get_cycle(session: Session, name: str) -> tuple[cycles.DriveCycle, str]:
     """(cycle, "library" | "user")."""
     if name.lower() in cycles.LIBRARY:
-        return cycles.load_cycle(name.lower()), "library"
+        return _library_cycle(name.lower()), "library"
     row = session.scalar(select(CycleRow).where(CycleRow.name == name))
     if row is None:
         raise NotFound(f"no drive cycle '{name}'")
@@ -61,7 +64,18 @@ def get_cycle(session: Session, name: str) -> tuple[cycles.DriveCycle, str]:
 
 
 def library_body(name: str) -> dict:
-    return yaml.safe_load((scenario_mod.SCENARIO_DIR / f"{name}.yaml").read_text())
+    path = scenario_mod.SCENARIO_DIR / f"{name}.yaml"
+    return copy.deepcopy(_library_body(path, path.stat().st_mtime_ns))  # callers may change their copy
+
+
+@functools.lru_cache(maxsize=256)
+def _library_body(path, mtime_ns: int) -> dict:
+    return yaml.safe_load(path.read_text())
+
+
+@functools.lru_cache(maxsize=32)
+def _library_cycle(name: str) -> cycles.DriveCycle:
+    return cycles.load_cycle(name)  # a frozen DriveCycle with read-only arrays: safe to share
 
 
 def lookup_scenario(session: Session, ref: int | str) -> tuple[str, dict, int | None]:

@@ -58,7 +58,8 @@ def record(sc, path: str | Path, duration_s: float | None = None, rates_hz: dict
             "duration_s": "" if duration_s is None else repr(duration_s), "parameter_set": sc.parameter_set,
             "parameter_set_sha256": paramset.load(sc.parameter_set, sc.overrides).sha256,
             "software_version": software_version(), "started_by": "til sim"}
-    writer = ArchiveWriter(tmp, meta, rates_hz, start_time_ns=time.time_ns(), first_seq=0)
+    rates = {**(rates_hz or {}), **sc.recording.archive_hz}
+    writer = ArchiveWriter(tmp, meta, rates or None, start_time_ns=time.time_ns(), first_seq=0)
     rerun = RerunSink(meta["run_id"], Path(rrd_path)) if rrd_path is not None else None
     pub = ArchivePublisher(writer, rerun)
     run = None

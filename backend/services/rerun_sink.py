@@ -52,7 +52,8 @@ import rerun.blueprint as rrb
 from rt_worker.signals import N_CHANNELS, SIGNALS
 
 DEFAULT_RATES_HZ = {"*": 25.0, "engine": 100.0, "input_dyno": 100.0}  # "*": every other topic
-FLUSH_S = 0.5             # sim time buffered before a send
+FLUSH_S = 2.0             # sim time buffered before a send (each send is a chunk per entity, ~1 kB of
+                          # overhead each: at 0.5 s a full FTP-75 was 260 MB of .rrd, at 2 s ~130 MB)
 MAX_PENDING_ROWS = 20000  # also send when sim time stalls, so the buffer stays bounded
 SERIES_PER_SEND = 8       # rerun takes ~40 us per series and send: pieces of 8 keep each write_block short
 LOOPBACK = "127.0.0.1"

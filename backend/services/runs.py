@@ -123,7 +123,8 @@ class RunManager:
                 "parameter_set": str(row.scenario.get("parameter_set", "reference")),
                 "parameter_set_sha256": row.parameter_set_sha256, "software_version": software_version(),
                 "started_by": row.started_by or ""}
-        archive = ArchiveWriter(Path(row.archive_dir) / "run.mcap", meta, self.archive_rates_hz,
+        rates = {**(self.archive_rates_hz or {}), **row.scenario.get("recording", {}).get("archive_hz", {})}
+        archive = ArchiveWriter(Path(row.archive_dir) / "run.mcap", meta, rates or None,
                                 start_time_ns=start_ns, first_seq=first_seq)
         rerun = RerunSink(row.id, Path(row.archive_dir) / "run.rrd", self.rerun_url)
         with self._lock:

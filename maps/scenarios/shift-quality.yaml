@@ -4,4 +4,4 @@ profile:
   pedal: [[0, 0], [1, 0], [1.2, 0.5], [18, 0.5], [18.2, 0], [24, 0], [24.2, 0.9], [32, 0.9]]
   selector: [[0, "D"]]
 duration_s: 32
-recording: {rate_hz: 1000}
+recording: {rate_hz: 1000, archive_hz: {output_dyno: 1000, transmission: 1000, engine: 1000, wheels: 500}}

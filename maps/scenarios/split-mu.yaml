@@ -7,4 +7,4 @@ schedules:
   mu_left: [[0, 0.08]]
   mu_right: [[0, 1.0]]
 duration_s: 8
-recording: {rate_hz: 400}
+recording: {rate_hz: 400, archive_hz: {wheels: 1000, output_dyno: 1000}}

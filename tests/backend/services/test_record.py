@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 
@@ -28,6 +29,9 @@ def test_sim_out_archives_the_same_run_as_til_sim(tmp_path):
     assert len(got["input_dyno"]) == summary["timing"]["ticks"]  # every tick, teardown included
     meta = archive.read_metadata(tmp_path / "sq.mcap")
     assert meta["til.run"]["scenario_name"] == "shift-quality" and "til.summary" in meta
+    # the scenario's own archive rates over the defaults (shift quality wants 1 kHz half-shaft torques)
+    assert json.loads(meta["til.run"]["rates_hz"])["output_dyno"] == sc.recording.archive_hz["output_dyno"] == 1000
+    assert len(got["output_dyno"]) == summary["timing"]["ticks"] // 4
     assert [e["to"] for e in archive.read_events(tmp_path / "sq.mcap") if e["type"] == "state"][-1] == "finished"
     assert (tmp_path / "sq.rrd").stat().st_size > 0
     assert not list(tmp_path.glob("*.partial"))

@@ -1,0 +1,93 @@
+"""Calibration jobs (torque cut): one at a time, in a thread of the backend that drives the batch runner
+(rt_worker/calibration: a local process pool, or a Dask cluster). Progress and result go to the catalog; the
+ECU table changes only on an explicit apply of a finished job, written atomically by the calibration code,
+so a failed or cancelled job never leaves a half-written table."""
+
+from __future__ import annotations
+
+import threading
+import time
+import uuid
+
+from backend.db import CalibrationRow, Database, now
+from backend.services.runs import Conflict, finite
+
+ACTIVE = ("queued", "running")
+
+
+class CalibrationManager:
+    def __init__(self, db: Database, workers: int | None = None, cluster: str | None = None):
+        self.db, self.workers, self.cluster = db, workers, cluster
+        self._lock = threading.Lock()
+        self._active: tuple[str, threading.Event] | None = None
+
+    def start(self, request: dict, user: str) -> CalibrationRow:
+        with self._lock:
+            if self._active is not None:
+                raise Conflict(f"calibration {self._active[0]} is still running: one at a time (cancel it first)")
+            job_id = time.strftime("%Y%m%d-%H%M%S-") + uuid.uuid4().hex[:6]
+            row = CalibrationRow(id=job_id, request=request, state="queued", progress={"done": 0, "total": 0},
+                                 created_by=user)
+            with self.db.sessions() as s:
+                s.add(row)
+                s.commit()
+            cancel = threading.Event()
+            self._active = (job_id, cancel)
+        threading.Thread(target=self._run, args=(job_id, request, cancel), name=f"cal-{job_id}", daemon=True).start()
+        return row
+
+    def _run(self, job_id: str, request: dict, cancel: threading.Event) -> None:
+        from rt_worker.calibration.torque_cut import CalibrationCancelled, calibrate
+
+        last = [0.0]
+
+        def progress(done: int, total: int) -> None:
+            if time.monotonic() - last[0] > 0.2 or done == total:  # the catalog is not a progress bar's ring
+                last[0] = time.monotonic()
+                self._update(job_id, state="running", progress={"done": done, "total": total})
+
+        self._update(job_id, state="running")
+        try:
+            result = calibrate(pedals=request.get("pedals"), shifts=request.get("shifts"),
+                               param_set=request.get("parameter_set", "reference"), workers=self.workers,
+                               cluster=self.cluster, progress=progress, cancel=cancel)
+            self._update(job_id, state="finished", result=finite(result), ended_at=now())
+        except CalibrationCancelled:
+            self._update(job_id, state="cancelled", ended_at=now(), error="cancelled")
+        except Exception as e:  # noqa: BLE001 - the job ends failed with the reason, the table untouched
+            self._update(job_id, state="failed", ended_at=now(), error=f"{type(e).__name__}: {e}"[:2000])
+        finally:
+            with self._lock:
+                self._active = None
+
+    def cancel(self, job_id: str) -> None:
+        with self._lock:
+            if self._active is None or self._active[0] != job_id:
+                raise Conflict(f"calibration {job_id} is not running")
+            self._active[1].set()
+
+    def apply(self, job_id: str, user: str) -> CalibrationRow:
+        from rt_worker.calibration.torque_cut import apply
+
+        with self.db.sessions() as s:
+            row = s.get(CalibrationRow, job_id)
+            if row is None:
+                raise LookupError(job_id)
+            if row.state != "finished" or not row.result:
+                raise Conflict(f"calibration {job_id} is {row.state}: only a finished one can be applied")
+            apply(row.result, row.request.get("parameter_set", "reference"))
+            row.applied_at, row.applied_by = now(), user
+            s.commit()
+            return row
+
+    def _update(self, job_id: str, **fields) -> None:
+        with self.db.sessions() as s:
+            row = s.get(CalibrationRow, job_id)
+            for k, v in fields.items():
+                setattr(row, k, v)
+            s.commit()
+
+    def close(self) -> None:
+        with self._lock:
+            if self._active is not None:
+                self._active[1].set()

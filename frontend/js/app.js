@@ -1,0 +1,239 @@
+// Console entry point: login, the header (run state, alarms, links, E-stop), routing between the views,
+// and the one live WebSocket every view's state comes from.
+
+import { api, getToken, setToken, setUnauthorizedHandler } from "./api.js";
+import { $, $$, ACTIVE_STATES, clearMsg, showError, STATE_CLASS } from "./dom.js";
+import { LiveSocket } from "./live-socket.js";
+import { addAlarm, applyRole, emit, on, setRun, state } from "./store.js";
+import * as calibration from "./views/calibration.js";
+import * as cycles from "./views/cycles.js";
+import * as live from "./views/live.js";
+import * as runs from "./views/runs.js";
+import * as scenarios from "./views/scenarios.js";
+import * as schedules from "./views/schedules.js";
+
+const VIEWS = { live, scenarios, schedules, cycles, runs, calibration };
+const started = new Set();
+let current = null;
+let socket = null;
+
+// Tests and the benchmark read the page's counters here (chart updates, frames, heap-free state).
+window.__til = { state, stats: {}, socket: null };
+
+// ------------------------------------------------------------------------------------------ E-stop
+// Any role may press it; no confirmation (an E-stop must never wait for a second click). Esc anywhere on
+// the page presses it, also while typing in a field: the capture-phase listener sees the key first.
+const ESTOP_KEY = "Escape";
+
+async function estop(source) {
+  if (!state.me) {
+    banner("bad", "E-stop needs a login (any role): log in, or use the cell's hardware E-stop.");
+    return;
+  }
+  const at = new Date().toLocaleTimeString();
+  banner("bad", `E-STOP sent (${source}) at ${at}…`);
+  try {
+    const r = await api("/estop", { method: "POST" });
+    if (r.effective) {
+      banner("bad", `E-STOP (${source}) at ${at}: run ${r.run} is brought to a fast safe stop. Watch the state.`);
+    } else {
+      banner("info", `E-stop (${source}) at ${at}: ${r.detail || "no run in progress"} (nothing to stop).`);
+    }
+    if (r.run) setTimeout(() => refreshRun(r.run), 1500); // in case the live link is down
+  } catch (e) {
+    banner("bad", `E-STOP REQUEST FAILED (${source}) at ${at}: ${e.message}. USE THE HARDWARE E-STOP.`);
+  }
+}
+
+function banner(kind, text) {
+  const b = $("#banner");
+  b.hidden = false;
+  b.className = `banner ${kind}`;
+  b.textContent = text;
+  const close = document.createElement("button");
+  close.type = "button";
+  close.textContent = "dismiss";
+  close.style.marginLeft = "12px";
+  close.onclick = () => { b.hidden = true; };
+  b.append(close);
+}
+window.__til.banner = banner;
+
+// ------------------------------------------------------------------------------------------ header
+function renderRun(run) {
+  const b = $("#run-badge");
+  if (!run) return;
+  b.className = `badge ${STATE_CLASS[run.state] || "st-idle"}`;
+  b.dataset.state = run.state;
+  b.textContent = `${run.scenario || run.scenario_name || "run"}: ${run.state}${run.reason ? ` — ${run.reason}` : ""}`;
+  b.title = `run ${run.id}`;
+}
+
+function renderAlarms(alarms) {
+  const b = $("#alarm-badge");
+  const order = ["warning", "alarm", "shutdown", "error"];
+  const worst = alarms.reduce((w, a) => (order.indexOf(a.level) > order.indexOf(w) ? a.level : w), "none");
+  b.className = `badge lvl-${worst}`;
+  b.textContent = alarms.length ? `${alarms.length} alarm${alarms.length > 1 ? "s" : ""}, worst: ${worst.toUpperCase()}`
+    : "no alarms";
+}
+
+function renderLink({ status, detail }) {
+  const b = $("#link-badge");
+  b.className = `badge link-${status}`;
+  b.textContent = { open: "live: connected", connecting: "live: connecting…", lost: "LIVE LINK LOST: retrying",
+    unauthorized: "live: token refused", closed: "live: —" }[status] || status;
+  b.title = detail || "";
+}
+
+async function pollHealth() {
+  try {
+    const h = await api("/health");
+    const w = $("#worker-badge");
+    w.className = `badge ${h.worker.connected ? "link-open" : "link-lost"}`;
+    w.textContent = h.worker.connected ? "worker: ok" : `WORKER LOST: ${h.worker.lost_reason || "not connected"}`;
+    const run = state.run;
+    const linkDown = state.link.status !== "open";
+    if (h.active_run && (!run || run.id !== h.active_run || linkDown)) await refreshRun(h.active_run);
+    else if (!h.active_run && run && ACTIVE_STATES.has(run.state) && linkDown) await refreshRun(run.id);
+  } catch (e) {
+    const w = $("#worker-badge");
+    w.className = "badge link-lost";
+    w.textContent = `BACKEND UNREACHABLE: ${e.text || e.message}`;
+  }
+}
+
+async function refreshRun(id) {
+  try {
+    const r = await api(`/runs/${encodeURIComponent(id)}`);
+    setRun({ id: r.id, state: r.state, reason: r.reason, scenario: r.scenario_name, clock: r.clock });
+    for (const a of r.live?.alarms || []) if (!state.alarms.some((x) => x.sim_time_s === a.sim_time_s)) addAlarm(a);
+  } catch (e) {
+    console.warn("refresh run:", e.message);
+  }
+}
+
+// ------------------------------------------------------------------------------------------ live link
+function onMessage(msg) {
+  switch (msg.type) {
+    case "run":
+      setRun({ id: msg.id, state: msg.state, reason: msg.reason || "", ...(msg.scenario ? { scenario: msg.scenario } : {}) });
+      break;
+    case "alarm":
+      addAlarm(msg);
+      break;
+    case "timing":
+      state.timing = msg;
+      emit("timing", msg);
+      break;
+    case "event":
+      emit("event", msg.event || {});
+      break;
+    case "error":
+      if (!("reply_to" in msg)) addAlarm({ level: "error", text: `worker error: ${msg.error || JSON.stringify(msg)}` });
+      else emit("live-error", msg);
+      break;
+    default:
+      emit(msg.type, msg);
+  }
+}
+
+// ------------------------------------------------------------------------------------------ routing
+function route() {
+  const name = (location.hash || "#live").slice(1).split("/")[0];
+  const view = VIEWS[name] ? name : "live";
+  for (const sec of $$("main > .view")) sec.hidden = sec.id !== `view-${view}`;
+  for (const a of $$("#nav a")) a.classList.toggle("active", a.dataset.view === view);
+  if (current && current !== view) VIEWS[current].hide?.();
+  current = view;
+  const ctx = { socket };
+  if (!started.has(view)) {
+    started.add(view);
+    VIEWS[view].init(ctx);
+  }
+  VIEWS[view].show?.();
+}
+
+// ------------------------------------------------------------------------------------------ login
+async function tryLogin(token) {
+  setToken(token);
+  try {
+    state.me = await api("/me");
+    return null;
+  } catch (e) {
+    setToken(null);
+    return e;
+  }
+}
+
+async function start() {
+  $("#login").hidden = true;
+  $("#who").textContent = `${state.me.name} · ${state.me.role}`;
+  $("#who").dataset.role = state.me.role;
+  $("#logout").hidden = false;
+  applyRole(document);
+  try {
+    for (const s of await api("/signals")) state.signals.set(s.name, s);
+  } catch (e) {
+    banner("bad", `Cannot read the signal list: ${e.message}`);
+  }
+  socket = new LiveSocket(getToken(), {
+    onFrame: (f, sub) => live.onFrame(f, sub),
+    onMessage,
+    onStatus: (status, detail = "") => { state.link = { status, detail }; emit("link", state.link); },
+  });
+  window.__til.socket = socket;
+  started.add("live");
+  live.init({ socket });
+  socket.connect();
+  try {
+    const [last] = await api("/runs?limit=1");
+    if (last && !state.run) {
+      setRun({ id: last.id, state: last.state, reason: last.reason, scenario: last.scenario_name, clock: last.clock });
+      for (const a of last.live?.alarms || []) addAlarm(a);
+    }
+  } catch (e) {
+    banner("bad", `Cannot read the run archive: ${e.message}`);
+  }
+  pollHealth();
+  setInterval(pollHealth, 3000);
+  window.addEventListener("hashchange", route);
+  route();
+}
+
+function showLogin(err) {
+  $("#login").hidden = false;
+  $("#login-token").focus();
+  if (err) showError($("#login-msg"), err);
+}
+
+function boot() {
+  on("run", renderRun);
+  on("alarms", renderAlarms);
+  on("link", renderLink);
+  $("#estop").addEventListener("click", () => estop("button"));
+  window.addEventListener("keydown", (e) => {
+    if (e.key === ESTOP_KEY && !e.repeat) {
+      e.preventDefault();
+      estop("Esc key");
+    }
+  }, { capture: true });
+  $("#logout").addEventListener("click", () => {
+    setToken(null);
+    location.hash = "";
+    location.reload(); // the cleanest way to drop every view's state and restore the removed controls
+  });
+  setUnauthorizedHandler(() => banner("bad", "The backend refused the token (revoked?): log out and log in again."));
+  $("#login-form").addEventListener("submit", async (e) => {
+    e.preventDefault();
+    clearMsg($("#login-msg"));
+    const err = await tryLogin($("#login-token").value.trim());
+    if (err) showLogin(err);
+    else start();
+  });
+  const token = getToken();
+  if (!token) return showLogin();
+  tryLogin(token).then((err) => (err ? showLogin(err) : start()));
+}
+
+boot();
