@@ -18,6 +18,7 @@ from numba import njit
 
 from rt_worker import safety
 from rt_worker.analysis.cycle_validity import check_trace
+from rt_worker.analysis.shift_quality import shifts_detail
 from rt_worker.bench import gearbox as gb
 from rt_worker.bench import interface as bi
 from rt_worker.bench import plant, tcu
@@ -314,6 +315,8 @@ class Simulation:
             "nonfinite": bool(acc[A_NONFINITE]),
             "final_gear": int(self.ps.tcu[tcu.S_GEAR]),
             "safety": self.safety_report(),
+            # per shift: phases, output torque dip/overshoot, jerk, flare, tie-up, clutch energy (at the trace rate)
+            "shifts_detail": shifts_detail(tr, self.params.values),
         }
 
     def energy_report(self) -> dict:

@@ -123,6 +123,7 @@ function onMessage(msg) {
       addAlarm(msg);
       break;
     case "timing":
+      if (msg.run && state.run && msg.run !== state.run.id) break; // the replayed latest of an earlier run
       state.timing = msg;
       emit("timing", msg);
       break;

@@ -7,14 +7,17 @@ const U = () => window.uPlot;
 
 export const COLORS = ["#4fc3f7", "#ffb74d", "#81c784", "#e57373", "#ba68c8", "#fff176", "#4db6ac", "#f06292",
   "#a1887f", "#90a4ae"];
-export const DISCRETE = new Set(["gear", "gear_request", "shift_phase", "lockup_state", "selector",
-  "tire_mode_left", "tire_mode_right", "torque_reduction_request", "misfire_cylinder"]);
 
 const AXIS = { stroke: "#c8d0da", grid: { stroke: "#2a3440", width: 1 }, ticks: { stroke: "#2a3440" } };
 
 export function alpha(hex, a) {
   const n = parseInt(hex.slice(1), 16);
   return `rgba(${n >> 16},${(n >> 8) & 255},${n & 255},${a})`;
+}
+
+function put(a, i, v) {
+  if (i < a.length) a[i] = v;
+  else a.push(v);
 }
 
 export class LiveBuffer {
@@ -59,43 +62,45 @@ export class LiveBuffer {
 
   // Append a decoded frame; names: the subscription's channels in frame order.
   push(f, names) {
-    let first = 0;
     // time going back by more than a bucket is a new run (the worker restarts at 0): start afresh
     if (f.n && f.t[0] < this.lastT - 0.5) this.clear();
     const last = this.lastT;
+    let first = 0;
     while (first < f.n && f.t[first] <= last) first++; // overlap after a resubscribe: already held
-    const k = f.n - first;
-    if (k <= 0) return;
-    const cols = names.map((n) => this.ch.get(n));
-    const over = this.x.length + k - this.capacity;
-    if (over > 0) {
-      // shift in place: the arrays keep their length (the capacity) once full
-      const drop = Math.min(over, this.x.length);
-      this._shift(this.x, drop);
-      for (const c of this.ch.values()) { this._shift(c.min, drop); this._shift(c.max, drop); }
-    }
     const start = Math.max(first, f.n - this.capacity);
-    for (let i = start; i < f.n; i++) {
-      this.x.push(f.t[i]);
-      for (let c = 0; c < cols.length; c++) {
-        const col = cols[c];
-        if (!col) continue;
-        const lo = f.min[c][i], hi = f.max[c][i];
-        col.min.push(lo === lo ? lo : null); // NaN (no value, e.g. no cycle) -> null: a gap, not a 0
-        col.max.push(hi === hi ? hi : null);
+    const k = f.n - start;
+    if (k <= 0) return;
+    const len = this.x.length;
+    const drop = Math.max(0, len + k - this.capacity);
+    // Once full, every array keeps its length: shift left in place and overwrite the tail. (Shrinking
+    // .length and pushing again makes V8 reallocate the backing store on every frame.)
+    if (drop) {
+      this.x.copyWithin(0, drop);
+      for (const c of this.ch.values()) { c.min.copyWithin(0, drop); c.max.copyWithin(0, drop); }
+    }
+    const cols = names.map((n) => this.ch.get(n));
+    const w0 = len - drop;
+    for (let i = start, w = w0; i < f.n; i++, w++) put(this.x, w, f.t[i]);
+    for (let c = 0; c < cols.length; c++) {
+      const col = cols[c];
+      if (!col) continue;
+      const mn = f.min[c], mx = f.max[c];
+      for (let i = start, w = w0; i < f.n; i++, w++) {
+        const lo = mn[i], hi = mx[i];
+        put(col.min, w, lo === lo ? lo : null); // NaN (no value, e.g. no cycle) -> null: a gap, not a 0
+        put(col.max, w, hi === hi ? hi : null);
       }
     }
     // a buffer channel this frame does not carry (frames of the previous subscription, until the new one
     // answers): a gap, so every array stays as long as x
-    for (const col of this.ch.values()) {
-      while (col.min.length < this.x.length) { col.min.push(null); col.max.push(null); }
+    if (cols.length !== this.ch.size || cols.includes(undefined)) {
+      const carried = new Set(cols);
+      for (const col of this.ch.values()) {
+        if (carried.has(col)) continue;
+        for (let w = w0; w < w0 + k; w++) { put(col.min, w, null); put(col.max, w, null); }
+      }
     }
     this.version++;
-  }
-
-  _shift(a, k) {
-    a.copyWithin(0, k);
-    a.length -= k;
   }
 
   // the newest bucket of a channel: {min, max, mid} or null
@@ -115,12 +120,48 @@ function unitAxes(units) {
     grid: i === 0 ? AXIS.grid : { show: false }, size: 56, labelSize: 16 }));
 }
 
-let stepped = null;
-function pathsFor(name) {
-  if (!DISCRETE.has(name)) return undefined;
-  stepped = stepped || U().paths.stepped({ align: 1 });
-  return stepped;
+// One channel's min/max band as ONE uPlot series: a path builder that reduces the buckets to one column per
+// device pixel (the lowest min and highest max that fall in it) and returns a polygon between them to fill
+// and its two edges to stroke. The min series (next index) only takes part in the y range; it draws nothing.
+// Much cheaper than uPlot's own bands (two line paths plus a clipped fill per channel).
+const colX = [], colTop = [], colBot = []; // scratch, shared: paths are built one at a time
+
+function bandPaths(u, sidx, i0, i1) {
+  const xs = u.data[0], hi = u.data[sidx], lo = u.data[sidx + 1];
+  const scale = u.series[sidx].scale;
+  const stroke = new Path2D(), fill = new Path2D();
+  let n = 0, px = NaN, cMin = 0, cMax = 0;
+  const endCol = () => {
+    if (px !== px) return;
+    colX[n] = px;
+    colTop[n] = u.valToPos(cMax, scale, true);
+    colBot[n] = u.valToPos(cMin, scale, true);
+    n++;
+    px = NaN;
+  };
+  const endSegment = () => {
+    if (!n) return;
+    fill.moveTo(colX[0], colTop[0]);
+    stroke.moveTo(colX[0], colTop[0]);
+    for (let j = 1; j < n; j++) { fill.lineTo(colX[j], colTop[j]); stroke.lineTo(colX[j], colTop[j]); }
+    stroke.moveTo(colX[0], colBot[0]);
+    for (let j = 1; j < n; j++) stroke.lineTo(colX[j], colBot[j]);
+    for (let j = n - 1; j >= 0; j--) fill.lineTo(colX[j], colBot[j]);
+    fill.closePath();
+    n = 0;
+  };
+  for (let i = Math.max(0, i0 - 1); i <= Math.min(xs.length - 1, i1 + 1); i++) {
+    const a = lo[i], b = hi[i];
+    if (a == null || b == null) { endCol(); endSegment(); continue; } // a gap stays a gap
+    const p = Math.round(u.valToPos(xs[i], "x", true));
+    if (p !== px) { endCol(); px = p; cMin = a; cMax = b; }
+    else { if (a < cMin) cMin = a; if (b > cMax) cMax = b; }
+  }
+  endCol();
+  endSegment();
+  return { stroke, fill, clip: null, band: null, gaps: null, flags: 0 };
 }
+const noPath = () => null;
 
 // A live strip chart of some channels of a LiveBuffer, max and min drawn with the band between them.
 export class StripChart {
@@ -146,13 +187,11 @@ export class StripChart {
     if (this.u) this.u.destroy();
     const units = [...new Set(channels.map((c) => c.unit))];
     const series = [{ label: "t" }];
-    const bands = [];
     channels.forEach((c, i) => {
       const color = COLORS[i % COLORS.length];
-      const paths = pathsFor(c.name);
-      series.push({ label: `${c.name} max`, scale: c.unit, stroke: color, width: 1, paths, points: { show: false } });
-      series.push({ label: `${c.name} min`, scale: c.unit, stroke: color, width: 1, paths, points: { show: false } });
-      bands.push({ series: [series.length - 2, series.length - 1], fill: alpha(color, 0.3) });
+      series.push({ label: `${c.name} max`, scale: c.unit, stroke: color, fill: alpha(color, 0.35), width: 1,
+        paths: bandPaths, points: { show: false } });
+      series.push({ label: `${c.name} min`, scale: c.unit, stroke: color, width: 1, paths: noPath, points: { show: false } });
     });
     const opts = {
       width: this._width(), height: this.height, pxAlign: 0,
@@ -160,7 +199,7 @@ export class StripChart {
       scales: { x: { time: false, range: () => { const t = this.buf.lastT;
         return Number.isFinite(t) ? [Math.max(0, t - this.windowS), Math.max(t, this.windowS)] : [0, this.windowS]; } } },
       axes: [{ ...AXIS, label: "simulation time [s]", labelSize: 16 }, ...unitAxes(units)],
-      series, bands,
+      series,
     };
     this.data = this._dataRefs();
     this.u = new (U())(opts, this.data, this.plotBox);
@@ -219,8 +258,17 @@ export function fmtNum(v) {
 // resets). series: [{label, unit, values, color?, dash?}]; x: {label, unit, values, names?}.
 // dots: markers only (a value per category, e.g. per shift), x.names label the integer ticks.
 export function staticPlot(container, x, series, { height = 260, dots = false, zoom = true } = {}) {
+  const data = [x.values, ...series.map((s) => s.values)];
+  // the same axes and series as drawn already (an editor's live preview): new data only, so the page does
+  // not reflow under the operator's pointer
+  const sig = JSON.stringify([x.label, x.unit, x.names, series.map((s) => [s.label, s.unit, s.color]), height, dots, zoom]);
+  if (container._uplot && container._sig === sig && container.contains(container._uplot.root)) {
+    container._uplot.setData(data);
+    return container._uplot;
+  }
   if (container._uplot) { container._uplot.destroy(); container._ro.disconnect(); }
   container.textContent = "";
+  container._sig = sig;
   const units = [...new Set(series.map((s) => s.unit))];
   const xAxis = { ...AXIS, label: `${x.label} [${x.unit}]`, labelSize: 16 };
   if (x.names) {
@@ -238,7 +286,7 @@ export function staticPlot(container, x, series, { height = 260, dots = false, z
         ...(dots ? { paths: () => null, points: { show: true, size: 10, fill: color } } : {}) };
     })],
   };
-  const u = new (U())(opts, [x.values, ...series.map((s) => s.values)], container);
+  const u = new (U())(opts, data, container);
   container._uplot = u;
   container._ro = new ResizeObserver(() => u.setSize({ width: Math.max(240, container.clientWidth), height }));
   container._ro.observe(container);

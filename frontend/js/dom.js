@@ -53,6 +53,7 @@ export function showOk(box, text) {
 export function clearMsg(box) {
   if (!box) return;
   box.hidden = true;
+  box.className = "msg";
   box.textContent = "";
 }
 

@@ -1,8 +1,9 @@
 """Shift quality metrics from a run's trace: one record per gear shift, JSON-able and NaN-free.
 
 A shift is a maximal stretch of samples with shift_phase != 0 (1 fill, 2 torque, 3 inertia, 4 end; see
-rt_worker/bench/tcu.py), "from" the engaged gear on the sample before the stretch, "to" the engaged gear
-on the first sample after it (the TCU switches `gear` when the end phase is over).
+rt_worker/bench/tcu.py), split where a second shift follows at once; "from" is the engaged gear on its first
+sample, "to" the engaged gear on the first sample after it (the TCU switches `gear` when the end phase is
+over).
 
 Windows (times in s, per shift):
     shift     [t_start, t_end): the stretch itself (phase durations, flare, tie-up, clutch energy)
@@ -13,34 +14,41 @@ Windows (times in s, per shift):
     post      POST_S after t_judge (cut short by the next shift's start or the trace end)
 
 Output torque is the half-shaft torque meters' sum, left + right [N m] (the gearbox output torque less
-the carrier's inertia torque, which is under 1 % of it in a shift). Levels are window means.
+the carrier's inertia torque, which is under 1 % of it in a shift). Levels are window means of it; extremes
+(dip, overshoot, tie-up) are taken of it smoothed by the same SMOOTH_S moving average as the acceleration,
+so firing ripple does not count as a hole.
 
 Per shift (units in the key names; times s, torques N m, speeds rpm, energy J):
     kind "up"/"down", from, to, complete (False: the trace ends inside the shift; `to` is then the ECU's
     gear request), t_start_s, t_end_s, duration_s, fill_phase_s, torque_phase_s, inertia_phase_s,
-    end_phase_s, torque_reduction (the TCU asked the ECU for a cut), torque_cut_max_nm, pedal
+    end_phase_s, torque_reduction (the TCU asked the ECU for a cut), torque_cut_max_nm, pedal,
+    cut_recovery_s (from t_end until the ECU's cut is fully ramped out; 0 without a cut left)
     pre_torque_nm, post_torque_nm: output torque levels
     dip_nm = max(0, min(pre, post) - min of the output torque over the judged window)
     overshoot_nm = max(0, max of the output torque over the judged window - max(pre, post))
     jerk_pp_mps3: peak-to-peak of d(acceleration_mps2)/dt over the judged window; the acceleration is
-        smoothed first by a centred moving average of JERK_SMOOTH_S (an odd number of samples, at least
-        one, so 3 samples at 100 Hz: a 100 Hz trace keeps its raw 2-sample differences); the band kept
-        (< ~1/JERK_SMOOTH_S = 40 Hz) is what a passenger feels, firing pulses are filtered out
+        smoothed first by a centred moving average of SMOOTH_S (an odd number of samples, at least one:
+        3 samples at 100 Hz, 51 at 2 kHz); the band kept (below ~1/SMOOTH_S = 40 Hz) is what a passenger
+        feels, firing pulses are filtered out
     flare_rpm >= 0: the most the turbine speed rises above the synchronous speed of the old gear (upshift)
         or of the new gear (downshift) during the shift; synchronous speed = ratio * final_drive *
         output_speed_rad_s (the carrier) in rpm
     tie_up_nm >= 0: the output torque hole of the torque phase (both clutches carrying torque, so the gear
         set brakes itself): how far the output torque falls, during shift_phase == 2, below the hand-over
         floor min(pre, pre * r_to / r_from) (what the same input torque gives through the lower-torque of
-        the two ratios); tie_up = tie_up_nm > max(TIE_UP_ABS_NM, TIE_UP_FRAC * |pre * r_to / r_from|)
+        the two ratios); tie_up = tie_up_nm > tie_up_threshold_nm = max(TIE_UP_ABS_NM, TIE_UP_FRAC * |pre|):
+        a hole of a quarter of the drive torque is a sag the driver feels, 30 N m is the torque meters' ripple
+        left after the smoothing at low load. In this bench the hole also catches the converter lock-up
+        opening at the start of the shift (the TCU releases it when a shift begins), which takes the
+        turbine torque away just as a tie-up does
     clutch_energy_j: friction work of the two shift clutches, sum over both of |T_k| * |slip_k| dt, slip
         from the turbine and carrier speeds (slip_k = w_turbine - r_k * final_drive * w_carrier) and the
         torques estimated from the output torque: in the inertia phase only one clutch carries torque
-        (the off-going after the torque phase, the on-coming before it in a power-on downshift), so its
-        torque is output / (final_drive * r); in the torque phase the input torque is taken as constant
-        (the pre-shift level / (final_drive * r_from) when the torque phase comes first, the post level
-        / (final_drive * r_to) otherwise) and the two ratio equations give both clutch torques; fill and
-        end phases count as loss-free (kiss-point drag and the closing of a synchronous clutch)
+        (the on-coming once the torque phase has handed over; in a power-on downshift, inertia phase first,
+        the slipping off-going), so its torque is output / (final_drive * r); in the torque phase the input
+        torque is taken as constant (the pre-shift level / (final_drive * r_from) when the torque phase comes
+        first, the post level / (final_drive * r_to) otherwise) and the two ratio equations give both clutch
+        torques; fill and end phases count as loss-free (kiss-point drag, the closing of a synchronous clutch)
 """
 
 from __future__ import annotations
@@ -52,9 +60,9 @@ import numpy as np
 PRE_S = 0.2            # pre-shift level window [s]
 POST_S = 0.25          # post-shift level window [s]
 SETTLE_S = 0.25        # judged after the TCU and the ECU's ramp-out are done [s]
-JERK_SMOOTH_S = 0.025  # moving-average width before differentiating the acceleration [s]
-TIE_UP_ABS_NM = 25.0   # tie-up threshold: at least this deep ...
-TIE_UP_FRAC = 0.10     # ... and deeper than this share of the hand-over floor
+SMOOTH_S = 0.025       # moving-average width: acceleration before differentiating, output torque [s]
+TIE_UP_ABS_NM = 30.0   # tie-up threshold: deeper than this ...
+TIE_UP_FRAC = 0.25     # ... and than this share of the pre-shift output torque
 RPM_PER_RAD_S = 30.0 / math.pi
 
 FIELDS = ("time_s", "shift_phase", "gear", "gear_request", "turbine_speed_rpm", "output_speed_rad_s",
@@ -67,21 +75,33 @@ def _f(x) -> float:
     return x if math.isfinite(x) else 0.0
 
 
-def smoothed_jerk(t: np.ndarray, accel: np.ndarray, smooth_s: float = JERK_SMOOTH_S) -> np.ndarray:
-    """d(accel)/dt [m/s^3] after a centred moving average of smooth_s (edges: the mean of what exists)."""
+def smooth(t: np.ndarray, x: np.ndarray, width_s: float = SMOOTH_S) -> np.ndarray:
+    """Centred moving average over width_s (an odd number of samples, at least one; edges: the mean of what
+    exists)."""
     n = t.shape[0]
     if n < 2:
-        return np.zeros(n)
+        return np.asarray(x, dtype=np.float64)
     dt = float(np.median(np.diff(t)))
-    w = max(1, int(round(smooth_s / dt)) if dt > 0 else 1)
-    w += 1 - w % 2                                   # odd, centred
-    if w > 1:
-        k = np.ones(w)
-        accel = np.convolve(accel, k, mode="same") / np.convolve(np.ones(n), k, mode="same")
-    return np.gradient(accel, t)
+    w = max(1, int(round(width_s / dt))) if dt > 0 else 1
+    w += 1 - w % 2
+    x = np.asarray(x, dtype=np.float64)
+    if w == 1:
+        return x
+    k = np.ones(w)
+    return np.convolve(x, k, mode="same") / np.convolve(np.ones(n), k, mode="same")
 
 
-def _stretches(phase: np.ndarray) -> list[tuple[int, int]]:
+def smoothed_jerk(t: np.ndarray, accel: np.ndarray, width_s: float = SMOOTH_S) -> np.ndarray:
+    """d(accel)/dt [m/s^3] of the acceleration after `smooth`."""
+    if t.shape[0] < 2:
+        return np.zeros(t.shape[0])
+    return np.gradient(smooth(t, accel, width_s), t)
+
+
+def _stretches(phase: np.ndarray, gear: np.ndarray) -> list[tuple[int, int]]:
+    """[i0, i1) of every shift. A shift that follows another at once (the TCU starts the next one on the tick
+    after the last ended, so a recording below 4 kHz may show no phase-0 sample between them) is split off
+    where the engaged gear changes or the phase falls back to fill."""
     on = (phase != 0).astype(np.int8)
     d = np.diff(on)
     starts = list(np.flatnonzero(d == 1) + 1)
@@ -90,7 +110,13 @@ def _stretches(phase: np.ndarray) -> list[tuple[int, int]]:
         starts.insert(0, 0)
     if on.size and on[-1]:
         ends.append(on.size)
-    return list(zip(starts, ends, strict=True))
+    out = []
+    for i0, i1 in zip(starts, ends, strict=True):
+        ph, g = phase[i0:i1], gear[i0:i1]
+        cut = np.flatnonzero(((ph[1:] == 1) & (ph[:-1] > 1)) | (g[1:] != g[:-1])) + 1
+        bounds = [i0, *sorted(set((cut + i0).tolist())), i1]
+        out.extend((a, b) for a, b in zip(bounds, bounds[1:], strict=False) if b > a)
+    return out
 
 
 def _mean(x: np.ndarray, fallback: float) -> float:
@@ -129,14 +155,15 @@ def shift_metrics(trace, gear_ratios, final_drive: float) -> list[dict]:
     if n < 2:
         return []
     phase = np.asarray(trace["shift_phase"])
-    spans = _stretches(phase)
+    gear = np.asarray(trace["gear"])
+    spans = _stretches(phase, gear)
     if not spans:
         return []
     ratios = np.asarray(gear_ratios, dtype=np.float64)
     fd = float(final_drive)
     dt = float(np.median(np.diff(t)))
-    gear = np.asarray(trace["gear"])
     t_out = np.asarray(trace["halfshaft_torque_left_nm"]) + np.asarray(trace["halfshaft_torque_right_nm"])
+    t_smooth = smooth(t, t_out)
     w_t = np.asarray(trace["turbine_speed_rpm"]) / RPM_PER_RAD_S
     w_c = np.asarray(trace["output_speed_rad_s"])
     cut = np.asarray(trace["torque_cut_nm"])
@@ -148,7 +175,7 @@ def shift_metrics(trace, gear_ratios, final_drive: float) -> list[dict]:
     for k, (i0, i1) in enumerate(spans):
         next_start = spans[k + 1][0] if k + 1 < len(spans) else n
         complete = i1 < n
-        g_from = int(gear[i0 - 1]) if i0 > 0 else int(gear[i0])
+        g_from = int(gear[i0])     # the TCU switches `gear` only when the end phase is over
         g_to = int(gear[i1]) if complete else int(np.asarray(trace["gear_request"])[n - 1])
         if not (1 <= g_from <= ratios.size and 1 <= g_to <= ratios.size) or g_from == g_to:
             continue   # not a ratio change between forward gears (nothing to judge against)
@@ -160,15 +187,16 @@ def shift_metrics(trace, gear_ratios, final_drive: float) -> list[dict]:
         pre = _mean(t_out[max(i0 - n_pre, prev_end):i0], float(t_out[i0]))
         post = _mean(t_out[i_judge:min(i_judge + n_post, next_start)], float(t_out[max(i_judge, 1) - 1]))
         win = slice(i0, max(i_judge, i0 + 1))
-        lo, hi = float(np.min(t_out[win])), float(np.max(t_out[win]))
+        lo, hi = float(np.min(t_smooth[win])), float(np.max(t_smooth[win]))
         ph = phase[i0:i1]
         up = g_to > g_from
         sync = (r_from if up else r_to) * fd * w_c[i0:i1]
         flare = max(0.0, float(np.max(w_t[i0:i1] - sync)) * RPM_PER_RAD_S)
         floor = min(pre, pre * r_to / r_from)
         in_torque_phase = ph == 2
-        tie_depth = max(0.0, floor - float(np.min(t_out[i0:i1][in_torque_phase]))) if in_torque_phase.any() else 0.0
-        tie_threshold = max(TIE_UP_ABS_NM, TIE_UP_FRAC * abs(pre * r_to / r_from))
+        hole = t_smooth[i0:i1][in_torque_phase]
+        tie_depth = max(0.0, floor - float(np.min(hole))) if hole.size else 0.0
+        tie_threshold = max(TIE_UP_ABS_NM, TIE_UP_FRAC * abs(pre))
         jw = jerk[win]
         out.append({
             "kind": "up" if up else "down",
@@ -185,6 +213,7 @@ def shift_metrics(trace, gear_ratios, final_drive: float) -> list[dict]:
             "pedal": _f(np.asarray(trace["pedal"])[i0]),
             "torque_reduction": bool(np.any(req[i0:i1] > 0.5)),
             "torque_cut_max_nm": _f(np.max(cut[win])),
+            "cut_recovery_s": _f((j - i1) * dt),
             "pre_torque_nm": _f(pre),
             "post_torque_nm": _f(post),
             "dip_nm": _f(max(0.0, min(pre, post) - lo)),

@@ -17,8 +17,11 @@ export const DEFAULT_GROUPS = [
 // the readouts need these whatever the charts show
 export const READOUT_CHANNELS = ["engine_speed_rpm", "gear", "shift_phase", "vehicle_speed_kmh", "schedule_speed_kmh",
   "wheel_slip_left", "wheel_slip_right", "mu_left", "mu_right", "grade_pct"];
-export const POINTS_PER_S = 50; // 20 ms buckets: a torque pulse's peaks stay in the min/max band
-const MAX_FRAME_HZ = 60; // the worker publishes 40 blocks/s in real time: every one becomes a frame
+// 40 buckets/s of simulation time (25 ms, one worker block each): in real time every block completes a
+// bucket, so a frame and a chart update can come 40 times a second (a bucket is sent once complete: fewer
+// buckets per second would mean fewer updates). The min/max band keeps a torque pulse's peaks.
+export const POINTS_PER_S = 40;
+const MAX_FRAME_HZ = 60; // above the 40 blocks/s, so the frame rate is the worker's, not a cap of ours
 const STORE_KEY = "til.liveCharts";
 
 export class LiveCharts {

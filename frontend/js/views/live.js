@@ -11,6 +11,7 @@ import { LiveCharts } from "./live-charts.js";
 let charts = null;
 let aid = null;
 let lastState = null;
+let lastRunId = null;
 const PHASES = ["none", "fill", "torque", "inertia", "end"];
 const SCENARIO_KEY = "til.liveScenario";
 
@@ -82,7 +83,9 @@ async function startRun() {
   $("#run-start").disabled = true;
   try {
     const r = await api("/runs", { method: "POST", json: body });
-    showOk(msg, `Run ${r.id} (${r.scenario_name}, ${r.clock}${r.duration_s ? `, ${r.duration_s} s` : ""}): ${r.state}`);
+    // the state itself is in the State card (it changes); this line only says what was asked for
+    showOk(msg, `Run ${r.id} requested at ${new Date().toLocaleTimeString()}: ${r.scenario_name}, ${r.clock} clock, ` +
+      `${r.duration_s ? `${r.duration_s} s` : "whole scenario"}.`);
     setRun({ id: r.id, state: r.state, reason: r.reason, scenario: r.scenario_name, clock: r.clock });
   } catch (e) {
     showError(msg, e, "Not started: ");
@@ -138,6 +141,12 @@ async function onRun(run) {
   $("#live-run-id").textContent = run.id;
   $("#live-scenario").textContent = run.scenario || "—";
   $("#live-clock").textContent = run.clock || "—";
+  if (run.id !== lastRunId) { // a new run: nothing of the previous one's timing may look current
+    lastRunId = run.id;
+    $("#ro-timing .ro-val").textContent = "—";
+    $("#ro-overruns").textContent = "overruns: —";
+    $("#ro-timing").className = "ro";
+  }
   const key = `${run.id}:${run.state}`;
   if (key !== lastState) {
     lastState = key;

@@ -1,1 +1,192 @@
-export function init() {}
+// The run archive: filters (scenario, result, clock, dates, who), a run's summary (cycle validity, shifts,
+// slip, timing, safety, events), plots of its recorded data from the CSV export (drag to zoom), the
+// downloads and the rerun command. Download links carry ?token= so they work as plain links.
+
+import { api, tokenUrl } from "../api.js";
+import { staticPlot } from "../charts.js";
+import { $, ACTIVE_STATES, clearMsg, copyText, el, fmt, fmtTime, showError, stateBadge } from "../dom.js";
+import { state, unitOf } from "../store.js";
+
+const PLOT_DEFAULT = ["vehicle_speed_kmh", "schedule_speed_kmh", "engine_speed_rpm", "gear"];
+let selected = null;
+
+export function init() {
+  $("#rn-filters").addEventListener("submit", (e) => { e.preventDefault(); refresh(); });
+  for (const id of ["#rn-state", "#rn-clock", "#rn-since", "#rn-until"]) $(id).addEventListener("change", refresh);
+}
+
+export async function show() {
+  refresh();
+  try {
+    const dl = $("#rn-scenarios");
+    dl.textContent = "";
+    for (const s of await api("/scenarios")) dl.append(el("option", { value: s.name }));
+  } catch { /* the filter still takes free text */ }
+}
+
+function dayStart(value, end = false) {
+  const [y, m, d] = value.split("-").map(Number);
+  // the date is the operator's local day; the API compares in UTC
+  return new Date(y, m - 1, d + (end ? 1 : 0)).toISOString();
+}
+
+async function refresh() {
+  const msg = $("#rn-msg");
+  clearMsg(msg);
+  const q = new URLSearchParams({ limit: "200" });
+  const add = (key, v) => { if (v) q.set(key, v); };
+  add("scenario", $("#rn-scenario").value.trim());
+  add("state", $("#rn-state").value);
+  add("clock", $("#rn-clock").value);
+  add("started_by", $("#rn-by").value.trim());
+  if ($("#rn-since").value) q.set("since", dayStart($("#rn-since").value));
+  if ($("#rn-until").value) q.set("until", dayStart($("#rn-until").value, true));
+  try {
+    const runs = await api(`/runs?${q}`);
+    const tbody = $("#rn-table tbody");
+    tbody.textContent = "";
+    if (!runs.length) tbody.append(el("tr", {}, el("td", { colspan: 7, class: "note" }, "no run matches")));
+    for (const r of runs) {
+      tbody.append(el("tr", { dataset: { run: r.id }, class: r.id === selected ? "selected" : null, onclick: () => open(r.id) },
+        el("td", {}, r.id), el("td", {}, r.scenario_name), el("td", {}, r.clock), el("td", {}, stateBadge(r.state, r.reason)),
+        el("td", {}, r.reason), el("td", {}, r.started_by || ""), el("td", {}, fmtTime(r.started_at || r.created_at))));
+    }
+  } catch (e) {
+    showError(msg, e);
+  }
+}
+
+function card(title, ...rows) {
+  return el("div", { class: "card" }, el("h3", {}, title), el("dl", { class: "kv" }, ...rows.flat()));
+}
+const kv = (k, v) => [el("dt", {}, k), el("dd", {}, v)];
+
+function summaryCards(s) {
+  const out = [];
+  const c = s.cycle;
+  if (c) {
+    const ok = (c.violations ?? 0) === 0;
+    out.push(card("Drive cycle", kv("cycle", c.name), kv("validity", el("b", { class: ok ? "good" : "bad", id: "rn-validity" },
+      ok ? "VALID (EPA ±2 mph / ±1 s)" : `INVALID: ${c.violations} violation(s), ${fmt(c.violation_time_s, 1, "s")}`)),
+    kv("max speed error", fmt(c.max_speed_error_kmh, 2, "km/h")), kv("RMSSE", fmt(c.rmsse_kmh, 2, "km/h")),
+    (c.violation_list || []).slice(0, 8).map((v, i) => kv(`violation ${i + 1}`,
+      `${fmt(v[0], 1)}–${fmt(v[1], 1, "s")} ${v[2]}, worst ${fmt(v[3], 2, "km/h")} beyond`))));
+  }
+  out.push(card("Shifts", kv("shifts", `${s.shifts ?? "—"} (${s.upshifts ?? "—"} up, ${s.downshifts ?? "—"} down)`),
+    kv("gears used", (s.gears_used || []).join(", ") || "—"), kv("final gear", s.final_gear ?? "—")));
+  out.push(card("Wheel slip", kv("max left", fmt(s.max_slip?.left, 3, "(ratio)")), kv("max right", fmt(s.max_slip?.right, 3, "(ratio)"))));
+  const t = s.timing || {};
+  out.push(card("Timing", ...(t.p99_us != null ? [kv("lateness p50", fmt(t.p50_us, 0, "µs")), kv("p99", fmt(t.p99_us, 0, "µs")),
+    kv("p99.9", fmt(t.p999_us, 0, "µs")), kv("max", fmt(t.max_us, 0, "µs")), kv("overruns", t.overruns ?? "—")]
+    : [kv("clock", `${s.clock || "batch"}: not paced${t.ticks ? `, ${t.ticks} ticks` : ""}`)]),
+  kv("sim / wall time", `${fmt(s.sim_time_s, 1, "s")} / ${fmt(s.wall_time_s, 1, "s")}`), kv("real-time factor", fmt(s.real_time_factor, 2))));
+  const sf = s.teardown?.safety || s.safety || {};
+  out.push(card("Safety", kv("safe stop", sf.safe_stop || "none"), kv("at rest", sf.at_rest ? "yes" : "no"),
+    kv("trips", (sf.trips || []).map((x) => (typeof x === "string" ? x : JSON.stringify(x))).join("; ") || "none"),
+    kv("distance", fmt(s.distance_km, 3, "km")), kv("energy balance error", fmt((s.energy_balance_error ?? NaN) * 100, 3, "%"))));
+  return out;
+}
+
+async function open(id) {
+  selected = id;
+  for (const tr of document.querySelectorAll("#rn-table tbody tr")) tr.classList.toggle("selected", tr.dataset.run === id);
+  const box = $("#rn-detail");
+  box.textContent = "";
+  const msg = el("div", { class: "msg", hidden: true });
+  box.append(msg);
+  let r;
+  try {
+    r = await api(`/runs/${encodeURIComponent(id)}`);
+  } catch (e) {
+    return showError(msg, e);
+  }
+  box.append(el("h2", {}, `Run ${r.id}`, stateBadge(r.state, r.reason)),
+    el("dl", { class: "kv", id: "rn-head" }, kv("scenario", r.scenario_name), kv("result", `${r.state}: ${r.reason || "—"}`),
+      kv("clock", r.clock), kv("duration", r.duration_s ? fmt(r.duration_s, 1, "s") : "whole scenario"),
+      kv("started", `${fmtTime(r.started_at)} by ${r.started_by || "—"}`), kv("ended", `${fmtTime(r.ended_at)}${r.stopped_by ? `, stopped by ${r.stopped_by}` : ""}`),
+      kv("parameter set", `${r.scenario?.parameter_set || "reference"} (sha256 ${r.parameter_set_sha256.slice(0, 12)}…)`)));
+  if (ACTIVE_STATES.has(r.state)) {
+    box.append(el("p", { class: "note" }, "The run is in progress: its archive, summary and downloads come when it ends (see Live)."));
+    return;
+  }
+  if (r.summary) box.append(el("div", { class: "summary", id: "rn-summary" }, ...summaryCards(r.summary)));
+  else box.append(el("p", { class: "note" }, "No summary: the run ended without one (see the reason)."));
+  const dl = r.downloads || {};
+  if (Object.keys(dl).length) {
+    const labels = { mcap: "MCAP archive", rrd: "rerun recording (.rrd)", mf4: "MF4 (ASAM MDF)", csv: "CSV (100 Hz)" };
+    box.append(el("h3", {}, "Downloads"), el("div", { class: "buttons", id: "rn-downloads" },
+      ...Object.entries(dl).map(([k, path]) => el("a", { href: tokenUrl(path), download: `${r.id}.${k}`, dataset: { kind: k } }, labels[k] || k))));
+    if (dl.rrd) {
+      const cmd = `rerun ${tokenUrl(dl.rrd, true)}`;
+      const input = el("input", { id: "rn-rerun", readonly: true, value: cmd, onfocus: (e) => e.target.select() });
+      const btn = el("button", { type: "button", onclick: () => copyText(cmd, btn) }, "Copy");
+      box.append(el("h3", {}, "Open in rerun"), el("div", { class: "cmd" }, input, btn),
+        el("p", { class: "note" }, "Paste into a terminal where rerun is installed (pip install rerun-sdk). The link carries your token."));
+    }
+    box.append(plotPanel(r));
+  } else {
+    box.append(el("p", { class: "note" }, "No archive for this run (it did not get as far as recording)."));
+  }
+  try {
+    const actions = await api(`/runs/${encodeURIComponent(id)}/actions`);
+    if (actions.length) {
+      box.append(el("h3", {}, "Operator actions"), el("table", { class: "table" }, el("tbody", {}, ...actions.map((a) =>
+        el("tr", {}, el("td", {}, fmtTime(a.at)), el("td", {}, a.user), el("td", {}, a.action), el("td", {}, JSON.stringify(a.detail)))))));
+    }
+  } catch (e) {
+    box.append(el("div", { class: "msg msg-error" }, `actions: ${e.message}`));
+  }
+  const events = r.summary?.events || [];
+  if (events.length) {
+    box.append(el("h3", {}, "Events"), el("ul", { class: "events" }, ...events.map((e) =>
+      el("li", {}, e.sim_time_s != null ? `t = ${fmt(e.sim_time_s, 2, "s")} ` : "", el("b", {}, e.type === "state" ? `${e.from} → ${e.to}` : e.type),
+        e.reason ? ` — ${e.reason}` : "", e.level ? ` [${e.level}] ${e.channel} = ${fmt(e.value, 3, unitOf(e.channel))}` : ""))));
+  }
+}
+
+function plotPanel(r) {
+  const picks = new Set(PLOT_DEFAULT.filter((n) => n !== "schedule_speed_kmh" || r.summary?.cycle));
+  const chooser = el("details", {}, el("summary", {}, "Channels"), el("div", { class: "picker", style: "position:static;width:auto" },
+    ...[...state.signals.values()].filter((s) => s.name !== "time_s").map((s) => {
+      const cb = el("input", { type: "checkbox", value: s.name, checked: picks.has(s.name) || null,
+        onchange: () => (cb.checked ? picks.add(s.name) : picks.delete(s.name)) });
+      return el("label", { title: s.description }, cb, ` ${s.name} [${s.unit}]`);
+    })));
+  const rate = el("select", { id: "rn-rate" }, ...[10, 20, 50, 100, 400].map((v) => el("option", { value: v, selected: v === 20 || null }, `${v} Hz`)));
+  const plot = el("div", { class: "plot", id: "rn-plot" });
+  const msg = el("div", { class: "msg", hidden: true });
+  const draw = async () => {
+    clearMsg(msg);
+    if (!picks.size) return showError(msg, new Error("Pick at least one channel."));
+    plot.textContent = "loading…";
+    try {
+      const text = await api(`/runs/${encodeURIComponent(r.id)}/csv?rate_hz=${rate.value}&channels=${[...picks].join(",")}`);
+      const { cols, data } = parseCsv(text);
+      staticPlot(plot, { label: "simulation time", unit: "s", values: data[0] },
+        cols.slice(1).map((c, i) => ({ label: c, unit: unitOf(c), values: data[i + 1] })), { height: 320 });
+      plot.dataset.points = String(data[0].length);
+    } catch (e) {
+      plot.textContent = "";
+      showError(msg, e);
+    }
+  };
+  const panel = el("div", { id: "rn-plot-panel" }, el("h3", {}, "Recorded data ", el("small", { class: "note" }, "drag to zoom, double-click to reset")),
+    el("div", { class: "toolbar" }, chooser, el("label", {}, "Rate ", rate), el("button", { type: "button", id: "rn-plot-btn", onclick: draw }, "Plot")), msg, plot);
+  setTimeout(draw);
+  return panel;
+}
+
+// CSV of the export: a header of names, then numbers (empty = no value)
+function parseCsv(text) {
+  const lines = text.split("\n").filter((l) => l);
+  const cols = lines[0].split(",");
+  const data = cols.map(() => new Array(lines.length - 1));
+  for (let i = 1; i < lines.length; i++) {
+    const parts = lines[i].split(",");
+    for (let c = 0; c < cols.length; c++) {
+      const v = parts[c] === "" || parts[c] === undefined ? null : Number(parts[c]);
+      data[c][i - 1] = Number.isFinite(v) ? v : null;
+    }
+  }
+  return { cols, data };
+}

@@ -99,23 +99,22 @@ function edit(sc) {
   };
   progSel.addEventListener("change", showProgram);
   showProgram();
-  box.append(general, form);
+  const buttons = el("div", { class: "buttons" }); // above the fields: errors below never move them
+  box.append(buttons, general, form);
   const raw = el("details", { class: "full" }, el("summary", {}, "Body as JSON"),
     el("textarea", { id: "sc-raw", rows: 12, disabled: ro }));
   raw.addEventListener("toggle", () => { if (raw.open) { try { raw.querySelector("textarea").value = JSON.stringify(collect(), null, 2); } catch { /* a field does not parse: keep */ } } });
   box.append(raw);
-  const buttons = el("div", { class: "buttons" });
   if (editable) {
     buttons.append(el("button", { type: "button", class: "primary", id: "sc-save", onclick: () => save() }, sc.id ? "Save changes" : "Save new scenario"),
       el("button", { type: "button", id: "sc-validate", onclick: () => validate() }, "Validate"));
-    if (raw) buttons.append(el("button", { type: "button", id: "sc-apply-json", onclick: () => applyJson() }, "Apply JSON to the form"));
+    buttons.append(el("button", { type: "button", id: "sc-apply-json", onclick: () => applyJson() }, "Apply JSON to the form"));
     if (sc.id) buttons.append(el("button", { type: "button", class: "danger", id: "sc-delete", onclick: () => remove() }, "Delete"));
   }
   if (can("operator") && sc.source !== "new") {
     buttons.append(el("button", { type: "button", id: "sc-copy", onclick: () => edit({ id: null, name: `${sc.name}-copy`,
       source: "new", body: { ...structuredClone(current.body), name: undefined } }) }, "Copy as new"));
   }
-  box.append(buttons);
   if (sc.source === "new") $("#sc-f-name").value = sc.name;
 }
 
@@ -128,7 +127,7 @@ function input(f, value, ro) {
   const id = `sc-f-${f.path.replace(/\./g, "-")}`;
   if (f.kind === "select") {
     const opts = f.options();
-    const sel = el("select", { id, disabled: ro }, el("option", { value: "" }, "—"));
+    const sel = el("select", { id, disabled: ro }, el("option", { value: "" }, f.path === "parameter_set" ? "default (reference)" : "—"));
     for (const o of new Set([...opts, ...(typeof value === "string" && value ? [value] : [])])) sel.append(el("option", { value: o, selected: o === value || null }, o));
     if (value && typeof value === "object") sel.append(el("option", { value: "__inline", selected: true }, `${value.name || "inline"} (inline samples)`));
     return sel;
@@ -198,7 +197,7 @@ function clearErrors() {
 }
 
 function fieldError(path, text) {
-  const box = document.querySelector(`#sc-editor [data-field="${path}"]`);
+  const box = document.querySelector(`#sc-editor [data-field="${CSS.escape(path)}"]`);
   if (!box) return false;
   box.classList.add("has-error");
   const err = box.querySelector(".field-error");
@@ -207,7 +206,7 @@ function fieldError(path, text) {
   return true;
 }
 
-// loc (below body.body) -> the longest field path that exists in the form, else the general box
+// loc (below body.body) -> the longest prefix that is a field of the form, else the general box
 function showErrors(e) {
   const general = [];
   const located = locatedErrors(e, ["body", "body"]);
@@ -216,14 +215,16 @@ function showErrors(e) {
     for (let n = loc.length; n > 0 && !shown; n--) {
       const path = loc.slice(0, n).join(".");
       const rest = loc.slice(n).join(".");
-      shown = fieldError(path === "cycle" || path.startsWith("profile") || FIELDS.some((f) => f.path === path) || ["name", "schedules", "program"].includes(path)
-        ? path : "", rest ? `${rest}: ${msg}` : msg);
+      if (document.querySelector(`#sc-editor [data-field="${CSS.escape(path)}"]`)) {
+        shown = fieldError(path, rest ? `${rest}: ${msg}` : msg);
+      }
     }
-    if (!shown && loc.length === 0 && /program|duration_s is required/.test(msg)) shown = fieldError("program", msg);
+    // the model-level checks (exactly one program; a profile needs duration_s) have no field of their own
+    if (!shown && loc.length === 0 && /program|duration_s/.test(msg)) shown = fieldError("program", msg);
     if (!shown) general.push(`${loc.join(".") || "scenario"}: ${msg}`);
   }
-  if (!located.length) { // a text detail such as "name: a scenario 'x' exists already"
-    const m = /^(\w[\w.]*): (.*)$/.exec(e.text || "");
+  if (!located.length) { // a text detail such as "name: a scenario 'x' exists already" (409)
+    const m = /^(\w[\w.]*): (.*)$/s.exec(e.text || "");
     if (!(m && fieldError(m[1], m[2]))) general.push(e.message);
   }
   if (general.length) showError($("#sc-general"), new Error(general.join("\n")));

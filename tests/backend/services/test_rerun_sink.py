@@ -14,7 +14,7 @@ import pytest
 from rerun.chunk import RrdReader
 
 from backend.services import rerun_sink
-from backend.services.rerun_sink import DEFAULT_RATES_HZ, RerunServer, RerunSink, _rerun_executable
+from backend.services.rerun_sink import DEFAULT_RATES_HZ, FLUSH_S, RerunServer, RerunSink, _rerun_executable
 from rt_worker.signals import N_CHANNELS, NAMES, SIGNALS
 
 DT = 250e-6
@@ -111,12 +111,13 @@ def test_rrd_decimation_values_envelope_events(tmp_path):
     assert st["errors"] == 0, st["first_error"]
     assert st["rows"] == len(src) and st["events_logged"] == 3 and st["events_ignored"] == 1
     verify(path)
-    # sent every ~0.5 s of sim time while running, not only at close: 3 s -> ~6 one-chunk-per-entity sends
+    # sent every FLUSH_S of sim time while running, not only at close: one chunk per entity and send
     assert 0 < before_close["samples_sent"] < st["samples_sent"]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         chunks = [c for c in RrdReader(path).stream() if c.entity_path == "/engine/engine_speed_rpm"]
-    assert 5 <= len([c for c in chunks if not c.is_static]) <= 8
+    sends = 3.0 / FLUSH_S
+    assert sends - 1 <= len([c for c in chunks if not c.is_static]) <= sends + 2
 
     series, static, recordings = read_rrd(path)
     assert [r.recording_id for r in recordings] == ["run-a"]

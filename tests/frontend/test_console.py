@@ -1,0 +1,360 @@
+"""The browser console end to end: a real backend with a real worker (tests/conftest.py `backend`), the page
+in headless Chromium (Playwright, Debian's /usr/bin/chromium). Screenshots of every view go to
+artifacts/screenshots/<view>.png.
+
+The real-time runs are short (a few seconds of ftp75); no assertion depends on wall-clock speed, only on
+what the page shows and counts (window.__til.stats)."""
+
+import json
+import re
+from pathlib import Path
+
+import httpx
+import pytest
+from playwright.sync_api import Page, expect, sync_playwright
+
+CHROMIUM = Path("/usr/bin/chromium")
+SHOTS = Path(__file__).resolve().parents[2] / "artifacts" / "screenshots"
+START_TIMEOUT_MS = 300_000  # the first run after a change to rt_worker compiles (numba) before it runs
+STATE_TIMEOUT_MS = 30_000
+
+pytestmark = pytest.mark.skipif(not CHROMIUM.exists(), reason="needs Chromium at /usr/bin/chromium")
+
+
+@pytest.fixture(scope="module")
+def browser():
+    SHOTS.mkdir(parents=True, exist_ok=True)
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=str(CHROMIUM), headless=True)
+        yield b
+        b.close()
+
+
+@pytest.fixture(scope="module")
+def warm_backend(backend):
+    """The backend after one short real-time run: the first run after a change to rt_worker compiles (numba,
+    minutes), which is no part of what the page is tested for."""
+    api = backend.client()
+    r = api.post("/api/runs", json={"scenario": "ftp75", "clock": "realtime", "duration_s": 0.5})
+    assert r.status_code == 201, r.text
+    run = backend.wait_run(r.json()["id"], timeout_s=900)
+    assert run["state"] == "finished", run
+    return backend
+
+
+@pytest.fixture(scope="module")
+def tokens(backend):
+    return {"admin": backend.admin_token, "operator": backend.token("operator", "op-anna"),
+            "viewer": backend.token("viewer", "view-ben")}
+
+
+class Console:
+    """A logged-in page; `errors` collects uncaught JS exceptions (asserted empty by each test)."""
+
+    def __init__(self, browser, backend, token: str, view: str = "live"):
+        self.context = browser.new_context(viewport={"width": 1500, "height": 1000})  # own sessionStorage
+        self.page: Page = self.context.new_page()
+        self.errors: list[str] = []
+        self.page.on("pageerror", lambda e: self.errors.append(str(e)))
+        self.page.goto(f"{backend.url}/#{view}")
+        self.page.fill("#login-token", token)
+        self.page.click("#login-submit")
+        expect(self.page.locator("#login")).to_be_hidden()
+        expect(self.page.locator("#link-badge")).to_have_text("live: connected", timeout=STATE_TIMEOUT_MS)
+
+    def go(self, view: str) -> None:
+        self.page.goto(f"{self.page.url.split('#')[0]}#{view}")
+
+    def stats(self) -> dict:
+        return self.page.evaluate("() => ({...window.__til.stats})")
+
+    def shot(self, name: str) -> None:
+        self.page.screenshot(path=str(SHOTS / f"{name}.png"), full_page=True)
+
+    def close(self) -> None:
+        self.context.close()
+        assert not self.errors, f"JavaScript errors on the page: {self.errors}"
+
+
+@pytest.fixture
+def console(browser, warm_backend, tokens):
+    made = []
+
+    def open_(role: str = "operator", view: str = "live") -> Console:
+        made.append(Console(browser, warm_backend, tokens[role], view))
+        return made[-1]
+
+    yield open_
+    for c in made:
+        c.close()
+
+
+def start_from_page(c: Console, duration_s: float, clock: str = "realtime") -> str:
+    page = c.page
+    expect(page.locator("#run-start")).to_be_enabled(timeout=STATE_TIMEOUT_MS)
+    page.select_option("#run-scenario", "ftp75")
+    page.check(f"input[name=run-clock][value={clock}]")
+    page.fill("#run-duration", str(duration_s))
+    page.click("#run-start")
+    msg = page.locator("#run-msg")
+    expect(msg).to_have_class(re.compile("msg-ok"))
+    expect(msg).to_contain_text("Run ")
+    run_id = re.search(r"Run (\S+)", msg.text_content()).group(1)
+    expect(page.locator("#live-run-id")).to_have_text(run_id)
+    return run_id
+
+
+def test_live_run_start_charts_move_and_stop(console, backend):
+    c = console("operator")
+    page = c.page
+    expect(page.locator("#charts .chart-card")).to_have_count(5)  # speeds, torques, slip, gear/phase, mu/grade
+    run_id = start_from_page(c, 10)
+    expect(page.locator("#live-state")).to_have_attribute("data-state", "running", timeout=START_TIMEOUT_MS)
+    expect(page.locator("#run-badge")).to_contain_text("running")
+    before = c.stats()
+    page.wait_for_function(f"() => window.__til.stats.chartUpdates > {before['chartUpdates'] + 20}"
+                           f" && window.__til.stats.points > {before['points'] + 50}", timeout=STATE_TIMEOUT_MS)
+    after = c.stats()
+    assert after["frames"] > before["frames"] and after["buckets"] > before["buckets"]
+    expect(page.locator("#ro-engine .ro-val")).to_have_text(re.compile(r"^\d+$"))  # a number of rpm, not "—"
+    expect(page.locator("#ro-timing .ro-val")).to_have_text(re.compile(r"\d+ / \d+"))  # lateness from the worker
+    expect(page.locator("#aid-plot canvas")).to_have_count(1)  # the cycle ahead, from GET /api/cycles/ftp75
+    page.fill('#values-card form[data-name="grade_pct"] input', "5")  # the road during the run
+    page.click('#values-card form[data-name="grade_pct"] button')
+    expect(page.locator("#values-msg")).to_contain_text("grade_pct = 5 %")
+    expect(page.locator("#ro-road .ro-val")).to_contain_text("· 5.0", timeout=STATE_TIMEOUT_MS)  # the trace follows
+    c.shot("live")
+    page.click("#run-stop")
+    expect(page.locator("#live-state")).to_have_attribute("data-state", "finished", timeout=STATE_TIMEOUT_MS)
+    expect(page.locator("#live-reason")).to_contain_text("operator stop")
+    run = backend.wait_run(run_id)
+    assert run["state"] == "finished" and "operator stop" in run["reason"] and run["stopped_by"] == "op-anna"
+
+
+def test_estop_by_click_and_by_key_reach_the_safe_state(console, backend):
+    c = console("operator")
+    page = c.page
+    for how in ("click", "key"):
+        run_id = start_from_page(c, 30)
+        expect(page.locator("#live-state")).to_have_attribute("data-state", "running", timeout=START_TIMEOUT_MS)
+        if how == "click":
+            page.click("#estop")
+        else:
+            page.focus("#run-duration")  # Esc works while typing in a field too
+            page.keyboard.press("Escape")
+        expect(page.locator("#live-state")).to_have_attribute("data-state", "aborted", timeout=STATE_TIMEOUT_MS)
+        expect(page.locator("#live-reason")).to_contain_text("e-stop")
+        expect(page.locator("#run-badge")).to_contain_text("aborted")
+        expect(page.locator("#banner")).to_contain_text("E-STOP")
+        run = backend.wait_run(run_id)
+        assert run["state"] == "aborted" and "e-stop" in run["reason"], (how, run["reason"])
+        actions = backend.client().get(f"/api/runs/{run_id}/actions").json()
+        assert any(a["action"] == "estop" and a["user"] == "op-anna" for a in actions)
+        if how == "click":
+            c.shot("estop")
+
+
+def test_alarms_are_shown_with_their_levels(console, backend):
+    # ftp75 with two limits the idling engine (~700 rpm) trips at once: a warning (the run goes on), then an
+    # alarm after 0.3 s (a controlled safe stop: aborted)
+    limits = [{"channel": "engine_speed_rpm", "level": "warning", "high": 400.0},
+              {"channel": "engine_speed_rpm", "level": "alarm", "high": 500.0, "hold_s": 0.3}]
+    r = backend.client().post("/api/scenarios",
+                              json={"name": "ftp75-tight-limits", "body": {"cycle": "ftp75", "limits": limits}})
+    assert r.status_code == 201, r.text
+    c = console("operator")
+    page = c.page
+    page.reload()  # the scenario picker reads the list at login
+    expect(page.locator("#run-start")).to_be_enabled(timeout=STATE_TIMEOUT_MS)
+    page.select_option("#run-scenario", "ftp75-tight-limits")
+    page.fill("#run-duration", "20")
+    page.click("#run-start")
+    expect(page.locator("#live-state")).to_have_attribute("data-state", "aborted", timeout=START_TIMEOUT_MS)
+    expect(page.locator("#live-reason")).to_contain_text("alarm")
+    items = page.locator("#alarm-list li")
+    expect(items).to_have_count(2)
+    expect(page.locator('#alarm-list li[data-level="warning"] .lvl')).to_have_text("WARNING")
+    expect(page.locator('#alarm-list li[data-level="alarm"] .lvl')).to_have_class(re.compile("lvl-alarm"))
+    expect(page.locator('#alarm-list li[data-level="alarm"]')).to_contain_text("engine_speed_rpm")
+    expect(page.locator('#alarm-list li[data-level="alarm"]')).to_contain_text("rpm")  # value with its unit
+    expect(page.locator("#alarm-badge")).to_contain_text("worst: ALARM")
+    c.shot("alarms")
+
+
+def test_bad_scenario_shows_the_message_at_its_field(console):
+    c = console("operator", "scenarios")
+    page = c.page
+    page.click("#sc-new")
+    page.fill("#sc-f-name", "bad-pedal")
+    page.fill("#sc-f-profile-pedal", "[[0, 0], [1, 2]]")  # pedal must lie in 0..1
+    page.click("#sc-save")
+    err = page.locator('[data-field="profile.pedal"] .field-error')
+    expect(err).to_be_visible()
+    expect(err).to_contain_text("0..1")
+    c.shot("scenarios")
+    page.fill("#sc-f-name", "bad name!")  # the name's pattern: a 422 at ["body", "name"]
+    page.fill("#sc-f-profile-pedal", "[[0, 0], [1, 0.3]]")
+    page.click("#sc-save")
+    expect(page.locator('[data-field="name"] .field-error')).to_contain_text("pattern")
+    expect(page.locator('[data-field="profile.pedal"] .field-error')).to_be_hidden()
+    page.fill("#sc-f-name", "gentle-launch")
+    page.click("#sc-save")
+    expect(page.locator("#sc-general")).to_contain_text("Saved")
+    expect(page.locator('#sc-table tr[data-name="gentle-launch"]')).to_have_count(1)
+
+
+def test_bad_cycle_csv_shows_the_reason(console, tmp_path):
+    c = console("operator", "cycles")
+    page = c.page
+    bad = tmp_path / "bad-cycle.csv"
+    bad.write_text("time_s,speed_kmh\n0,0\n1,-5\n")
+    page.set_input_files("#cy-file", str(bad))
+    page.click("#cy-upload")
+    msg = page.locator("#cy-import-msg")
+    expect(msg).to_have_class(re.compile("msg-error"))
+    expect(msg).to_contain_text("line 3")
+    expect(msg).to_contain_text("negative speed")
+    c.shot("cycles-rejected")
+    good = tmp_path / "ramp.csv"
+    good.write_text("time_s,speed_kmh\n0,0\n10,30\n20,30\n30,0\n")
+    page.set_input_files("#cy-file", str(good))
+    page.fill("#cy-name", "ramp-test")
+    page.click("#cy-upload")
+    expect(msg).to_contain_text("Imported ramp-test")
+    expect(page.locator('#cy-table tr[data-name="ramp-test"]')).to_have_count(1)
+    expect(page.locator("#cy-plot canvas")).to_have_count(1)
+    c.shot("cycles")
+
+
+def test_schedule_editor_plots_before_saving(console):
+    c = console("operator", "schedules")
+    page = c.page
+    page.click("#sd-new")
+    expect(page.locator("#sd-plot canvas")).to_have_count(1)  # the preview, nothing saved yet
+    page.fill("#sd-name", "ice-patch")
+    page.fill("#sd-mu_left", "0, 1.0\n40, 3.0")  # mu must lie in 0.01..1.5
+    page.click("#sd-save")
+    expect(page.locator('[data-field="mu_left"] .field-error')).to_contain_text("0.01..1.5")
+    page.fill("#sd-mu_left", "0, 1.0\n40, 1.0\n41, 0.1")
+    page.fill("#sd-mu_right", "x")  # client-side: not a point
+    expect(page.locator('[data-field="mu_right"] .field-error')).to_contain_text("line 1")
+    page.fill("#sd-mu_right", "0, 1.0")
+    page.click("#sd-save")
+    expect(page.locator("#sd-general")).to_contain_text("Saved")
+    expect(page.locator('#sd-table tr[data-name="ice-patch"]')).to_have_count(1)
+    c.shot("schedules")
+
+
+def test_finished_run_in_the_archive_with_summary_and_downloads(console, backend):
+    api = backend.client()
+    r = api.post("/api/runs", json={"scenario": "ftp75", "clock": "batch", "duration_s": 20})
+    assert r.status_code == 201, r.text
+    run_id = r.json()["id"]
+    assert backend.wait_run(run_id)["state"] == "finished"
+    c = console("viewer", "runs")  # reading the archive is a viewer's right
+    page = c.page
+    row = page.locator(f'#rn-table tr[data-run="{run_id}"]')
+    expect(row).to_have_count(1)
+    row.click()
+    expect(page.locator("#rn-validity")).to_contain_text("VALID")
+    summary = page.locator("#rn-summary")
+    for text in ("Drive cycle", "max speed error", "Shifts", "Wheel slip", "Timing", "Safety"):
+        expect(summary).to_contain_text(text)
+    links = page.locator("#rn-downloads a")
+    expect(links).to_have_count(4)
+    kinds = set()
+    with httpx.Client(base_url=backend.url, timeout=120) as plain:  # no header: the link's ?token= must do
+        for i in range(4):
+            href = links.nth(i).get_attribute("href")
+            kinds.add(links.nth(i).get_attribute("data-kind"))
+            resp = plain.get(href)
+            assert resp.status_code == 200, (href, resp.text[:200])
+            assert len(resp.content) > 100
+    assert kinds == {"mcap", "rrd", "mf4", "csv"}
+    cmd = page.locator("#rn-rerun").input_value()
+    assert cmd.startswith(f"rerun {backend.url}/api/runs/{run_id}/rrd?token=")
+    page.wait_for_function("() => Number(document.querySelector('#rn-plot')?.dataset.points) > 100", timeout=60_000)
+    expect(page.locator("#rn-plot canvas")).to_have_count(1)
+    c.shot("runs")
+    page.select_option("#rn-state", "aborted")  # the filter: this finished run is not aborted
+    expect(row).to_have_count(0)
+    page.select_option("#rn-state", "finished")
+    expect(row).to_have_count(1)
+
+
+def test_viewer_is_not_offered_start_or_edit_controls(console):
+    c = console("viewer")
+    page = c.page
+    expect(page.locator("#who")).to_contain_text("viewer")
+    for sel in ("#run-card", "#run-start", "#run-stop", "#run-scenario", "#values-card", "#sc-new", "#sd-new",
+                "#cy-import", "#cy-upload", "#cal-form", "#cal-start"):
+        assert page.locator(sel).count() == 0, f"{sel} is offered to a viewer"
+    expect(page.locator("#estop")).to_be_visible()
+    expect(page.locator("#estop")).to_be_enabled()
+    c.shot("viewer")
+    c.go("scenarios")
+    page.click('#sc-table tr[data-name="ftp75"]')
+    expect(page.locator("#sc-editor h2")).to_contain_text("ftp75")
+    for sel in ("#sc-save", "#sc-validate", "#sc-copy", "#sc-delete", "#sc-apply-json"):
+        assert page.locator(sel).count() == 0, f"{sel} is offered to a viewer"
+    expect(page.locator("#estop")).to_be_visible()
+    page.click("#estop")  # a viewer may press it: with no run it is answered, not refused
+    expect(page.locator("#banner")).to_contain_text("no run in progress")
+
+
+def test_calibration_view_without_the_api_says_so(console, backend):
+    c = console("operator", "calibration")
+    page = c.page
+    status = backend.client().get("/api/calibrations").status_code
+    if status == 404:
+        expect(page.locator("#cal-missing")).to_be_visible()
+        expect(page.locator("#cal-missing")).to_contain_text("not available")
+    else:  # the backend has it by now: the list is shown instead
+        expect(page.locator("#cal-missing")).to_be_hidden()
+        expect(page.locator("#cal-table")).to_be_visible()
+    c.shot("calibration-api")
+
+
+def test_calibration_view_to_the_contract(console):
+    """The calibration API as the issue specifies it, answered by the test (page.route), so the view is
+    checked against the contract whether or not the backend has it yet."""
+    job = {"id": 7, "state": "running", "progress": {"done": 1, "total": 4}, "error": None, "result": None,
+           "applied": False}
+    cases = [{"shift": s, "pedal": p, "cost_no_cut": 3.0 + i, "cost_standin": 2.0 + i / 2,
+              "cost_calibrated": 1.0 + i / 4, "flare_rpm": 120.0 - 10 * i, "tie_up": 0.1, "depth": 0.4,
+              "start_s": 0.05, "ramp_s": 0.12}
+             for i, (s, p) in enumerate([("1-2", 0.3), ("1-2", 0.6), ("2-3", 0.3), ("2-3", 0.6)])]
+    posted = []
+
+    def handle(route):
+        req = route.request
+        path = req.url.split("/api", 1)[1].split("?")[0]
+        if req.method == "POST":
+            posted.append((path, req.post_data))
+            if path.endswith("/apply"):
+                job["applied"] = True
+            return route.fulfill(status=201 if path.endswith("torque-cut") else 200, content_type="application/json",
+                                 body=json.dumps({"id": 7, "state": "queued"} if path.endswith("torque-cut") else job))
+        body = [job] if path == "/calibrations" else job
+        return route.fulfill(status=200, content_type="application/json", body=json.dumps(body))
+
+    c = console("operator", "live")
+    page = c.page
+    page.route(re.compile(r".*/api/calibrations.*"), handle)
+    page.on("dialog", lambda d: d.accept())
+    c.go("calibration")
+    page.fill("#cal-pedals", "0.3, 0.6")
+    page.fill("#cal-shifts", "1-2, 2-3")
+    page.click("#cal-start")
+    expect(page.locator("#cal-state")).to_have_text("running")
+    assert json.loads(posted[0][1]) == {"pedals": [0.3, 0.6], "shifts": ["1-2", "2-3"]}
+    expect(page.locator("#cal-apply")).to_be_disabled()  # not before it finished
+    job.update(state="finished", progress={"done": 4, "total": 4}, result={"wall_time_s": 42.0, "cases": cases})
+    expect(page.locator("#cal-state")).to_have_text("finished", timeout=10_000)  # the view polls
+    expect(page.locator("#cal-cases tbody tr")).to_have_count(4)
+    expect(page.locator("#cal-plot canvas")).to_have_count(1)
+    expect(page.locator("#cal-apply")).to_be_enabled()
+    c.shot("calibration")
+    page.click("#cal-apply")
+    expect(page.locator("#cal-apply")).to_have_text("Applied")
+    assert ("/calibrations/7/apply", None) in posted
