@@ -180,6 +180,7 @@ class CalibrationIn(Strict):
                                        description="pedal positions 0..1 (default: the table's breakpoints)")
     shifts: list[SHIFTS] | None = Field(None, min_length=1, description="upshifts (default: all five)")
     parameter_set: str = Field("reference", pattern=r"^[A-Za-z0-9_.\-]+$", max_length=100)
+    search: Literal["full", "reduced"] = Field("full", description="reduced: a coarse search, for a quick look")
 
     @field_validator("pedals")
     @classmethod

@@ -98,6 +98,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_bench)
     etp_commands.add_parser(sub)
+    __import__("rt_worker.calibration.commands", fromlist=["add_parser"]).add_parser(sub)  # til calibrate
     worker_commands.add_parser(sub)
     from backend import serve  # the backend is its own package; `til serve` is one more command of the same CLI
 

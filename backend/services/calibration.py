@@ -37,7 +37,7 @@ class CalibrationManager:
         return row
 
     def _run(self, job_id: str, request: dict, cancel: threading.Event) -> None:
-        from rt_worker.calibration.torque_cut import CalibrationCancelled, calibrate
+        from rt_worker.calibration.torque_cut import REDUCED_SEARCH, CalibrationCancelled, calibrate
 
         last = [0.0]
 
@@ -50,7 +50,8 @@ class CalibrationManager:
         try:
             result = calibrate(pedals=request.get("pedals"), shifts=request.get("shifts"),
                                param_set=request.get("parameter_set", "reference"), workers=self.workers,
-                               cluster=self.cluster, progress=progress, cancel=cancel)
+                               cluster=self.cluster, progress=progress, cancel=cancel,
+                               search=REDUCED_SEARCH if request.get("search") == "reduced" else None)
             self._update(job_id, state="finished", result=finite(result), ended_at=now())
         except CalibrationCancelled:
             self._update(job_id, state="cancelled", ended_at=now(), error="cancelled")

@@ -116,9 +116,12 @@ async function refreshRun(id) {
 // ------------------------------------------------------------------------------------------ live link
 function onMessage(msg) {
   switch (msg.type) {
-    case "run":
+    case "run": {
+      const known = state.run?.id === msg.id && state.run.scenario;
       setRun({ id: msg.id, state: msg.state, reason: msg.reason || "", ...(msg.scenario ? { scenario: msg.scenario } : {}) });
+      if (!known && !msg.scenario) refreshRun(msg.id); // the replayed latest state names no scenario or clock
       break;
+    }
     case "alarm":
       addAlarm(msg);
       break;

@@ -62,8 +62,9 @@ export class LiveBuffer {
 
   // Append a decoded frame; names: the subscription's channels in frame order.
   push(f, names) {
-    // time going back by more than a bucket is a new run (the worker restarts at 0): start afresh
-    if (f.n && f.t[0] < this.lastT - 0.5) this.clear();
+    // Time going back is a new run (the worker restarts at 0): start afresh. Within a run it only increases;
+    // after a resubscribe the first bucket may repeat the last one held (same t, exactly: k * ticks / 4000).
+    if (f.n && f.t[0] < this.lastT - 1e-9) this.clear();
     const last = this.lastT;
     let first = 0;
     while (first < f.n && f.t[first] <= last) first++; // overlap after a resubscribe: already held

@@ -5,13 +5,17 @@ artifacts/screenshots/<view>.png.
 The real-time runs are short (a few seconds of ftp75); no assertion depends on wall-clock speed, only on
 what the page shows and counts (window.__til.stats)."""
 
+import base64
 import json
 import re
 from pathlib import Path
 
 import httpx
+import numpy as np
 import pytest
 from playwright.sync_api import Page, expect, sync_playwright
+
+from backend.services.live import encode_frame
 
 CHROMIUM = Path("/usr/bin/chromium")
 SHOTS = Path(__file__).resolve().parents[2] / "artifacts" / "screenshots"
@@ -300,6 +304,25 @@ def test_viewer_is_not_offered_start_or_edit_controls(console):
     expect(page.locator("#estop")).to_be_visible()
     page.click("#estop")  # a viewer may press it: with no run it is answered, not refused
     expect(page.locator("#banner")).to_contain_text("no run in progress")
+    page.click("#logout")
+    expect(page.locator("#login")).to_be_visible()
+    assert page.evaluate("() => sessionStorage.getItem('til.token')") is None
+
+
+def test_channel_picker_changes_chart_and_subscription(console):
+    c = console("viewer")  # picking channels is reading: a viewer may
+    page = c.page
+    page.evaluate("() => localStorage.clear()")
+    card = page.locator('#charts .chart-card[data-chart="Wheel slip"]')
+    card.locator("summary").click()
+    card.locator('input[value="pedal"]').check()
+    expect(page.locator('#charts .chart-card[data-chart="Wheel slip"] .legend')).to_contain_text("pedal [-]")
+    page.wait_for_function("() => window.__til.stats.subscribed.includes('pedal')")
+    page.click("#chart-add")
+    expect(page.locator("#charts .chart-card")).to_have_count(6)
+    page.click("#chart-reset")
+    expect(page.locator("#charts .chart-card")).to_have_count(5)
+    page.wait_for_function("() => !window.__til.stats.subscribed.includes('pedal')")
 
 
 def test_calibration_view_without_the_api_says_so(console, backend):
@@ -358,3 +381,40 @@ def test_calibration_view_to_the_contract(console):
     page.click("#cal-apply")
     expect(page.locator("#cal-apply")).to_have_text("Applied")
     assert ("/calibrations/7/apply", None) in posted
+
+
+def test_frame_decoder_and_live_buffer_follow_the_wire_format(console):
+    """Frames made by the backend's own encoder, decoded by the page's: fields, the min/max layout, NaN as a
+    gap, the overlap after a resubscribe, the fixed capacity, and a new run (time back to 0) starting afresh."""
+    def frame(t, mn, mx, seq=0):
+        mn, mx = np.array(mn, dtype=float), np.array(mx, dtype=float)
+        raw = encode_frame(5, 100, seq, 2, 3, 1234.5, np.array(t), mn, mx)
+        return base64.b64encode(raw).decode()
+
+    nan = float("nan")
+    frames = [frame([0.0, 0.025, 0.05], [[1, 10], [2, nan], [3, 30]], [[1.5, 11], [2.5, nan], [3.5, 31]]),
+              frame([0.05, 0.075, 0.1], [[3, 30], [4, 40], [5, 50]], [[3.5, 31], [4.5, 41], [5.5, 51]], seq=1),
+              frame([0.0], [[9, 90]], [[9.5, 91]], seq=2)]
+    c = console("viewer")
+    out = c.page.evaluate("""async (frames) => {
+        const { decodeFrame } = await import('/js/live-socket.js');
+        const { LiveBuffer } = await import('/js/charts.js');
+        const bin = (b64) => Uint8Array.from(atob(b64), (ch) => ch.charCodeAt(0)).buffer;
+        const f = decodeFrame(bin(frames[0]));
+        const head = { C: f.C, n: f.n, seq: f.seq, framesDropped: f.framesDropped, bucketsDropped: f.bucketsDropped,
+                       wallTime: f.wallTime, sub: f.sub, bucketTicks: f.bucketTicks, t: [...f.t],
+                       min1: [...f.min[1]].map((v) => (Number.isNaN(v) ? "nan" : v)), max0: [...f.max[0]] };
+        const buf = new LiveBuffer(4);
+        buf.setChannels(['a', 'b']);
+        buf.push(f, ['a', 'b']);
+        buf.push(decodeFrame(bin(frames[1])), ['a', 'b']);
+        const full = { x: [...buf.x], bmin: [...buf.ch.get('b').min], amax: [...buf.ch.get('a').max] };
+        buf.push(decodeFrame(bin(frames[2])), ['a', 'b']);
+        return { head, full, after: { x: [...buf.x], amin: [...buf.ch.get('a').min], resets: buf.resets } };
+    }""", frames)
+    assert out["head"] == {"C": 2, "n": 3, "seq": 0, "framesDropped": 2, "bucketsDropped": 3, "wallTime": 1234.5,
+                           "sub": 5, "bucketTicks": 100, "t": [0.0, 0.025, 0.05], "min1": [10, "nan", 30],
+                           "max0": [1.5, 2.5, 3.5]}
+    # capacity 4: the oldest bucket went; 0.05 came twice (overlap) and is held once; NaN is a gap (null)
+    assert out["full"] == {"x": [0.025, 0.05, 0.075, 0.1], "bmin": [None, 30, 40, 50], "amax": [2.5, 3.5, 4.5, 5.5]}
+    assert out["after"] == {"x": [0.0], "amin": [9], "resets": 1}

@@ -4,6 +4,8 @@ from sqlalchemy import select
 from backend.api.deps import DB, Operator, Viewer
 from backend.db import CalibrationRow
 from backend.schemas import CalibrationIn, CalibrationOut
+from backend.services import catalog
+from rt_worker import paramset
 
 router = APIRouter(prefix="/calibrations", tags=["calibrations"])
 
@@ -27,6 +29,9 @@ def _get(db, job_id: str) -> CalibrationRow:
              description="Answers at once (state queued); poll GET /api/calibrations/{id} for progress and the "
                          "result; POST .../apply writes the table the ECU reads. One calibration at a time.")
 def start(item: CalibrationIn, request: Request, who: Operator) -> CalibrationOut:
+    if item.parameter_set not in paramset.list_sets():  # a name, never a path
+        raise catalog.error(["body", "parameter_set"], f"unknown parameter set '{item.parameter_set}' "
+                                                       f"(known: {', '.join(paramset.list_sets())})")
     row = request.app.state.calibrations.start(item.model_dump(), who.name)
     return _out(row)
 

@@ -115,10 +115,10 @@ function render(box, c) {
   const pct = p.total ? (100 * p.done) / p.total : 0;
   const msg = el("div", { class: "msg", hidden: true, id: "cal-detail-msg" });
   box.append(el("h2", {}, `Calibration ${c.id}`, el("span", { class: `state ${c.state === "finished" ? "st-done" : ACTIVE.has(c.state) ? "st-busy" : "st-bad"}`,
-    id: "cal-state" }, c.state), c.applied ? el("span", { class: "state st-run" }, "applied") : null),
+    id: "cal-state" }, c.state), c.applied ? el("span", { class: "state st-run" }, "applied") : null), // el() skips null
   el("div", { class: "progress", title: `${p.done} of ${p.total} cases` }, el("div", { style: `width:${pct}%` })),
   el("p", { class: "note" }, `${p.done ?? 0} of ${p.total ?? "?"} cases${c.result?.wall_time_s != null ? ` · wall time ${fmt(c.result.wall_time_s, 1, "s")}` : ""}`),
-  c.error ? el("div", { class: "msg msg-error" }, `error: ${c.error}`) : null, msg);
+  ...(c.error ? [el("div", { class: "msg msg-error", id: "cal-error" }, `error: ${c.error}`)] : []), msg);
   if (can("operator")) {
     const buttons = el("div", { class: "buttons" });
     const apply = el("button", { type: "button", class: "primary", id: "cal-apply", disabled: c.state !== "finished" || c.applied || null,

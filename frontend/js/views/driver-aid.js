@@ -92,8 +92,10 @@ export class DriverAid {
       bands: [{ series: [1, 2], fill: alpha("#81c784", 0.18) }],
       hooks: { draw: [(u) => this._cursor(u)] },
     }, this.data, this.plotBox);
-    new ResizeObserver(() => this.u && this.u.setSize({ width: Math.max(300, this.plotBox.clientWidth), height: 210 }))
-      .observe(this.plotBox);
+    if (!this.ro) { // one observer for the box, whichever plot is in it now
+      this.ro = new ResizeObserver(() => this.u && this.u.setSize({ width: Math.max(300, this.plotBox.clientWidth), height: 210 }));
+      this.ro.observe(this.plotBox);
+    }
   }
 
   _cursor(u) {

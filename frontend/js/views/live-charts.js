@@ -43,6 +43,7 @@ export class LiveCharts {
     window.__til.stats = this.stats;
     this._rate = { t: performance.now(), n: 0 };
     this._lastTick = 0;
+    this.lastFrameAt = 0; // performance.now() of the last frame: the readouts say when data stop coming
     this.build();
     this.subscribe();
     const loop = (now) => {
@@ -161,6 +162,7 @@ export class LiveCharts {
   }
 
   onFrame(f, sub) {
+    this.lastFrameAt = performance.now();
     let names = this.subNames.get(sub.subscription);
     if (!names) {
       this.subNames.clear();

@@ -32,7 +32,10 @@ export function init(ctx) {
   renderAlarms(state.alarms);
 }
 
-export function show() { charts?.setVisible(true); }
+export function show() {
+  charts?.setVisible(true);
+  if (can("operator")) loadScenarios(); // someone may have stored one meanwhile
+}
 export function hide() { charts?.setVisible(false); }
 export function onFrame(f, sub) { charts?.onFrame(f, sub); }
 
@@ -214,7 +217,14 @@ function readouts(buf) {
   $("#live-time").textContent = fmt(Number.isFinite(buf.lastT) ? buf.lastT : null, 2, "s");
   speedError(buf);
   const s = charts.stats;
-  $("#live-stats").textContent = `chart updates ${s.updatesPerS.toFixed(0)}/s · ${s.frames} frames · ` +
+  // a running run without frames: the readouts and charts are stale, and must say so
+  const silentS = (performance.now() - charts.lastFrameAt) / 1000;
+  const stale = state.run?.state === "running" && silentS > 2;
+  $("#readouts").classList.toggle("stale", stale);
+  const line = $("#live-stats");
+  line.classList.toggle("bad", stale);
+  line.textContent = (stale ? `NO LIVE DATA for ${silentS.toFixed(0)} s (${state.link.status}): the values shown are old · ` : "") +
+    `chart updates ${s.updatesPerS.toFixed(0)}/s · ${s.frames} frames · ` +
     `latency ${fmt(s.latencyS == null ? null : s.latencyS * 1000, 0, "ms")} · frames dropped ${s.serverFramesDropped + s.seqGaps}`;
 }
 

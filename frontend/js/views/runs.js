@@ -5,17 +5,25 @@
 import { api, tokenUrl } from "../api.js";
 import { staticPlot } from "../charts.js";
 import { $, ACTIVE_STATES, clearMsg, copyText, el, fmt, fmtTime, showError, stateBadge } from "../dom.js";
-import { state, unitOf } from "../store.js";
+import { on, state, unitOf } from "../store.js";
 
 const PLOT_DEFAULT = ["vehicle_speed_kmh", "schedule_speed_kmh", "engine_speed_rpm", "gear"];
 let selected = null;
+let visible = false;
 
 export function init() {
+  // a run that ends shows up in the list without a click
+  on("run", (r) => { if (visible && !ACTIVE_STATES.has(r.state)) refresh(); });
   $("#rn-filters").addEventListener("submit", (e) => { e.preventDefault(); refresh(); });
   for (const id of ["#rn-state", "#rn-clock", "#rn-since", "#rn-until"]) $(id).addEventListener("change", refresh);
 }
 
+export function hide() {
+  visible = false;
+}
+
 export async function show() {
+  visible = true;
   refresh();
   try {
     const dl = $("#rn-scenarios");
