@@ -28,32 +28,16 @@ def _pct(xs, q):
     return float(np.percentile(np.asarray(xs), q)) if len(xs) else None
 
 
-class _Collector:
-    def __init__(self):
-        self.blocks, self.can = [], []
-        self.stats = {}
-
-    def publish_block(self, rows, wait_s=0.0):
-        self.blocks.append(np.array(rows))
-        return True
-
-    def publish_can(self, frames):
-        self.can.append(np.array(frames))
-        return True
-
-    def publish_event(self, ev):
-        return True
-
-
 def archive_cost(duration_s: float) -> dict:
     """CPU seconds the backend spends per simulated second at 4 kHz: MCAP archive, rerun .rrd, live hub."""
     from backend.services.archive import ArchiveWriter
     from backend.services.live import LiveHub
     from backend.services.rerun_sink import RerunSink
     from rt_worker import scenario
+    from rt_worker.worker.ipc import MemoryPublisher
     from rt_worker.worker.runner import WorkerRun
 
-    col = _Collector()
+    col = MemoryPublisher()
     run = WorkerRun(scenario.load("ftp75"), "batch", "inprocess", duration_s, publisher=col)
     try:
         run.run()

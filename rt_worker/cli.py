@@ -6,6 +6,7 @@ import argparse
 import json
 import sys
 
+from rt_worker.calibration import commands as calibration_commands
 from rt_worker.cycles import CycleError
 from rt_worker.etp import commands as etp_commands
 from rt_worker.params import ParamError
@@ -98,7 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_bench)
     etp_commands.add_parser(sub)
-    __import__("rt_worker.calibration.commands", fromlist=["add_parser"]).add_parser(sub)  # til calibrate
+    calibration_commands.add_parser(sub)
     worker_commands.add_parser(sub)
     from backend import serve  # the backend is its own package; `til serve` is one more command of the same CLI
 

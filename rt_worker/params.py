@@ -108,8 +108,9 @@ def read_json(path: Path) -> dict:
         raise ParamError(f"{path}: not valid JSON ({e.msg} at line {e.lineno})") from None
     if not isinstance(data, dict):
         raise ParamError(f"{path}: the top level must be an object of key: value")
-    data.pop("_comment", None)  # a free-text note, the one key every file may have
-    return data
+    # "_"-keys are notes for people and tools (`_comment`, a calibration's `_provenance`), not parameters;
+    # every other unknown key stays an error
+    return {k: v for k, v in data.items() if not k.startswith("_")}
 
 
 def require_increasing(params, key: str, source: str) -> None:

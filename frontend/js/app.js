@@ -105,12 +105,19 @@ async function pollHealth() {
 
 async function refreshRun(id) {
   try {
-    const r = await api(`/runs/${encodeURIComponent(id)}`);
-    setRun({ id: r.id, state: r.state, reason: r.reason, scenario: r.scenario_name, clock: r.clock });
-    for (const a of r.live?.alarms || []) if (!state.alarms.some((x) => x.sim_time_s === a.sim_time_s)) addAlarm(a);
+    adoptRun(await api(`/runs/${encodeURIComponent(id)}`));
   } catch (e) {
     console.warn("refresh run:", e.message);
   }
+}
+
+// A run from REST: its state, and its alarms (while active: live.alarms; once ended: the summary's trips),
+// so a page opened after a fault still shows it.
+function adoptRun(r) {
+  setRun({ id: r.id, state: r.state, reason: r.reason, scenario: r.scenario_name, clock: r.clock });
+  const seen = (a) => state.alarms.some((x) => x.channel === a.channel && x.level === a.level);
+  for (const a of r.live?.alarms || []) if (!seen(a)) addAlarm(a);
+  for (const t of r.summary?.safety?.trips || []) if (typeof t === "object" && !seen(t)) addAlarm({ ...t });
 }
 
 // ------------------------------------------------------------------------------------------ live link
@@ -165,7 +172,7 @@ async function tryLogin(token) {
     state.me = await api("/me");
     return null;
   } catch (e) {
-    setToken(null);
+    if (e.status === 401 || e.status === 403) setToken(null); // a backend that is down keeps the token
     return e;
   }
 }
@@ -176,6 +183,12 @@ async function start() {
   $("#who").dataset.role = state.me.role;
   $("#logout").hidden = false;
   applyRole(document);
+  if (!window.uPlot) {
+    banner("bad", "The chart library did not load from /vendor/uplot (run `npm ci` in frontend/, or `make run`): " +
+      "no charts. The E-stop and the run controls still work.");
+    window.uPlot = function NoPlot() { this.setData = this.setSize = this.destroy = () => {}; }; // views keep working
+    window.uPlot.paths = {};
+  }
   try {
     for (const s of await api("/signals")) state.signals.set(s.name, s);
   } catch (e) {
@@ -192,10 +205,7 @@ async function start() {
   socket.connect();
   try {
     const [last] = await api("/runs?limit=1");
-    if (last && !state.run) {
-      setRun({ id: last.id, state: last.state, reason: last.reason, scenario: last.scenario_name, clock: last.clock });
-      for (const a of last.live?.alarms || []) addAlarm(a);
-    }
+    if (last && (!state.run || state.run.id === last.id)) adoptRun(last);
   } catch (e) {
     banner("bad", `Cannot read the run archive: ${e.message}`);
   }
@@ -237,6 +247,7 @@ function boot() {
   });
   const token = getToken();
   if (!token) return showLogin();
+  $("#login-token").value = token; // a retry is one click when the backend was down
   tryLogin(token).then((err) => (err ? showLogin(err) : start()));
 }
 

@@ -90,3 +90,20 @@ export function parseJsonField(text, what) {
     throw new Error(`${what}: not valid JSON (${e.message})`);
   }
 }
+
+// A second click confirms (within 5 s). Not window.confirm(): a modal dialog blocks the whole page, the
+// E-stop button and key included, for as long as it is open.
+export function armed(button, question) {
+  if (button.dataset.armed === "1") {
+    delete button.dataset.armed;
+    button.textContent = button.dataset.label;
+    return true;
+  }
+  button.dataset.armed = "1";
+  button.dataset.label = button.textContent;
+  button.textContent = question;
+  setTimeout(() => {
+    if (button.dataset.armed === "1") { delete button.dataset.armed; button.textContent = button.dataset.label; }
+  }, 5000);
+  return false;
+}

@@ -318,6 +318,40 @@ class TracePublisher:
         self._sock.close(linger=0)  # queued blocks for a dead backend must not hold up the worker's exit
 
 
+class MemoryPublisher:
+    """TracePublisher's interface, keeping everything in memory: what a run would send, for tests, benchmarks and
+    in-process references (WorkerRun(..., publisher=MemoryPublisher()))."""
+
+    def __init__(self):
+        self.blocks: list[np.ndarray] = []
+        self.can: list[np.ndarray] = []
+        self.events: list[dict] = []
+        self.next_seq = 0
+
+    def publish_block(self, rows: np.ndarray, wait_s: float = 0.0) -> bool:
+        self.blocks.append(np.array(rows))
+        self.next_seq += 1
+        return True
+
+    def publish_can(self, frames: np.ndarray) -> bool:
+        if len(frames):
+            self.can.append(np.array(frames))
+        return True
+
+    def publish_event(self, event: dict) -> bool:
+        self.events.append(event)
+        return True
+
+    @property
+    def rows(self) -> np.ndarray:
+        return np.concatenate(self.blocks) if self.blocks else np.zeros((0, N_CHANNELS))
+
+    @property
+    def stats(self) -> dict[str, int]:
+        return {"blocks_sent": len(self.blocks), "blocks_dropped": 0, "events_sent": len(self.events),
+                "events_dropped": 0, "seq": self.next_seq}
+
+
 # ------------------------------------------------------------------------------------------------ client
 
 

@@ -242,14 +242,7 @@ class WorkerRun:
                 started = busy_wait_until(next_ns)
                 lat.add(started - next_ns)
                 next_ns += PERIOD_NS
-            if poll is not None:
-                poll()
-            if watchdog_ns is not None and ss[safety.S_ACTIVE] == 0.0 and \
-                    (time.monotonic() - heartbeat()) * 1e9 > watchdog_ns:
-                safety.begin(st, safety.R_WATCHDOG)
-            if tick == n_end and ss[safety.S_ACTIVE] == 0.0:
-                self._scenario_summary = s.summary(time.perf_counter() - self._t0)
-                safety.begin(st, safety.R_END)
+            self._before_step(tick, n_end, poll, heartbeat, watchdog_ns)
             ticks.tick_model(mp, ms, prog, sp, st, tick, b)
             ecu.send_due(tick, b.ecu_tx)
             k = tick % BLOCK_TICKS
@@ -300,6 +293,18 @@ class WorkerRun:
         why = self.fault if reason == safety.R_FAULT and self.fault else safety.REASONS[reason]
         self.sm.to(end, f"{why}; at rest", tick * sim.DT)
 
+    def _before_step(self, tick: int, n_end: int, poll, heartbeat, watchdog_ns) -> None:
+        """Between steps, on every clock: the backend's commands, the watchdog, the scenario's end."""
+        st = self.s.safety_state
+        if poll is not None:
+            poll()
+        if watchdog_ns is not None and st.s[safety.S_ACTIVE] == 0.0 and \
+                (time.monotonic() - heartbeat()) * 1e9 > watchdog_ns:
+            safety.begin(st, safety.R_WATCHDOG)
+        if tick == n_end and st.s[safety.S_ACTIVE] == 0.0:
+            self._scenario_summary = self.s.summary(time.perf_counter() - self._t0)
+            safety.begin(st, safety.R_END)
+
     def _loop_blocks(self, poll, heartbeat) -> None:
         """The batch clock with the in-process bench: sim.run_ticks a block at a time (see the docstring)."""
         s = self.s
@@ -310,14 +315,7 @@ class WorkerRun:
         watchdog_ns = None if self.watchdog_s is None or heartbeat is None else int(self.watchdog_s * 1e9)
         tick = 0
         while True:
-            if poll is not None:
-                poll()
-            if watchdog_ns is not None and ss[safety.S_ACTIVE] == 0.0 and \
-                    (time.monotonic() - heartbeat()) * 1e9 > watchdog_ns:
-                safety.begin(st, safety.R_WATCHDOG)
-            if tick == n_end and ss[safety.S_ACTIVE] == 0.0:
-                self._scenario_summary = s.summary(time.perf_counter() - self._t0)
-                safety.begin(st, safety.R_END)
+            self._before_step(tick, n_end, poll, heartbeat, watchdog_ns)
             n = BLOCK_TICKS if tick >= n_end else min(BLOCK_TICKS, n_end - tick)  # a block ends at the end tick
             ran, _ = sim.run_ticks(mp, ms, prog, bp, ps, sp, st, s.can_e, s.can_t, b, tick, n, 1, ring, 0, row)
             keep = np.flatnonzero((np.arange(tick, tick + ran) % decim) == 0)[: s.trace.shape[0] - s.rows]

@@ -20,40 +20,22 @@ import websockets
 from backend.services import archive
 from rt_worker import scenario
 from rt_worker.signals import NAMES, SIGNALS
+from rt_worker.worker.ipc import MemoryPublisher
 from rt_worker.worker.runner import WorkerRun
 
 RERUN = str(Path(sys.executable).parent / "rerun")
 TOPICS = sorted({s.topic for s in SIGNALS} - {"clock"})
 
 
-class Collector:
-    """What the worker's publisher would send, kept in memory: the reference for the archive."""
-
-    def __init__(self):
-        self.blocks, self.events = [], []
-        self.stats = {}
-
-    def publish_block(self, rows, wait_s=0.0):
-        self.blocks.append(np.array(rows))
-        return True
-
-    def publish_can(self, frames):
-        return True
-
-    def publish_event(self, ev):
-        self.events.append(ev)
-        return True
-
-
 def worker_rows(name: str, duration_s: float) -> np.ndarray:
     """Every row the worker produces for this scenario (batch clock, in process: bit-identical to real time)."""
-    col = Collector()
+    col = MemoryPublisher()
     run = WorkerRun(scenario.load(name), "batch", "inprocess", duration_s, publisher=col)
     try:
         run.run()
     finally:
         run.close()
-    return np.concatenate(col.blocks)
+    return col.rows
 
 
 def check_archive_equals(mcap: Path, rows: np.ndarray) -> dict:

@@ -1,5 +1,6 @@
 """The torque-cut calibration on a reduced grid (2 upshifts x 2 pedals, REDUCED_SEARCH), on a copy of the
-reference parameter set (nothing under maps/ is written)."""
+reference parameter set with the hand-set stand-in table (so the tests do not depend on whether a calibrated
+table has been applied to the reference set; nothing under maps/ is written)."""
 
 import json
 import shutil
@@ -16,10 +17,15 @@ PEDALS = [0.4, 0.6]
 SHIFTS = ["1-2", "2-3"]
 
 
+STAND_IN = {"_comment": "hand-set stand-in (rows 1-2..5-6)", "pedal": [0.2, 0.4, 0.6, 0.8, 1.0],
+            "depth_frac": [[0.3] * 5] * 5, "start_s": [[0.0] * 5] * 5, "ramp_out_s": [[0.1] * 5] * 5}
+
+
 @pytest.fixture(scope="module")
 def param_set(tmp_path_factory):
     d = tmp_path_factory.mktemp("params") / "calib"
     shutil.copytree(PARAMS_DIR / "reference", d)
+    (d / "torque_cut.json").write_text(json.dumps(STAND_IN, indent=2) + "\n")
     return d
 
 
@@ -58,7 +64,7 @@ def test_table_has_the_ecu_format_and_keeps_uncovered_cells(pool_result, param_s
 
 
 def test_assemble_adds_grid_pedals_as_breakpoints():
-    base = paramset.load_components("reference")[1]["torque_cut"]
+    base = {k: STAND_IN[k] for k in ("pedal", *tc.KEYS)}
     point = {"depth_frac": 0.5, "start_s": 0.01, "ramp_out_s": 0.2}
     t = tc.assemble_table(base, {("3-4", 0.5): point})
     assert t["pedal"] == sorted(base["pedal"] + [0.5])
@@ -89,10 +95,9 @@ def test_apply_writes_atomically_a_table_the_loader_reads(pool_result, param_set
 
 def test_write_failure_leaves_the_file(tmp_path):
     target = tmp_path / "torque_cut.json"
-    shutil.copy(PARAMS_DIR / "reference" / "torque_cut.json", target)
+    target.write_text(json.dumps(STAND_IN))
     before = target.read_bytes()
-    table = paramset.load_components("reference")[1]["torque_cut"]
-    bad = {**table, "depth_frac": [[1.5] * 5] * 5}                 # out of the ECU's range
+    bad = {**STAND_IN, "depth_frac": [[1.5] * 5] * 5}                 # out of the ECU's range
     with pytest.raises(ParamError):
         tc.write_table(bad, target, {"tool": "test"})
     assert target.read_bytes() == before
@@ -134,7 +139,8 @@ def test_cancelled_calibration_leaves_the_table(param_set, how):
 
 
 def test_dask_gives_the_same_table(pool_result, param_set):
-    distributed = pytest.importorskip("distributed")
+    import distributed  # a dependency: the test must not skip where it is missing
+
     seen = []
     with distributed.LocalCluster(processes=True, n_workers=2, threads_per_worker=1, dashboard_address=None) as cl:
         r = calibrate(PEDALS, SHIFTS, param_set=str(param_set), cluster=cl, search=REDUCED_SEARCH,
@@ -183,13 +189,13 @@ def test_cost_punishes_flare_and_tie_up_hard():
     assert c_flare > worse + 50 and c_tie > worse + 50
 
 
-def test_search_runs_resume_the_shift_bit_for_bit():
+def test_search_runs_resume_the_shift_bit_for_bit(param_set):
     """The search continues a copy of the run up to the shift; it must be the run from t = 0 exactly."""
     import copy
 
     import numpy as np
 
-    case = tc._Case("reference", "2-3", 0.6, REDUCED_SEARCH)
+    case = tc._Case(str(param_set), "2-3", 0.6, REDUCED_SEARCH)
     for depth, ramp in ((0.0, 0.0), (0.55, 0.2), (1.0, 0.6)):
         t = copy.deepcopy(case.table)
         t["depth_frac"][1], t["ramp_out_s"][1] = [depth] * 5, [ramp] * 5

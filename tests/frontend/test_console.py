@@ -22,7 +22,12 @@ SHOTS = Path(__file__).resolve().parents[2] / "artifacts" / "screenshots"
 START_TIMEOUT_MS = 300_000  # the first run after a change to rt_worker compiles (numba) before it runs
 STATE_TIMEOUT_MS = 30_000
 
-pytestmark = pytest.mark.skipif(not CHROMIUM.exists(), reason="needs Chromium at /usr/bin/chromium")
+UPLOT = Path(__file__).resolve().parents[2] / "frontend" / "node_modules" / "uplot" / "dist" / "uPlot.iife.min.js"
+
+pytestmark = [
+    pytest.mark.skipif(not CHROMIUM.exists(), reason="needs Chromium at /usr/bin/chromium (make test installs it)"),
+    pytest.mark.skipif(not UPLOT.exists(), reason="needs uPlot: npm ci in frontend/ (make test does it)"),
+]
 
 
 @pytest.fixture(scope="module")
@@ -183,6 +188,10 @@ def test_alarms_are_shown_with_their_levels(console, backend):
     expect(page.locator('#alarm-list li[data-level="alarm"]')).to_contain_text("rpm")  # value with its unit
     expect(page.locator("#alarm-badge")).to_contain_text("worst: ALARM")
     c.shot("alarms")
+    # a page opened after the fault still shows it: the last run's trips from its summary
+    later = console("viewer", "runs")
+    expect(later.page.locator("#run-badge")).to_contain_text("aborted")
+    expect(later.page.locator("#alarm-badge")).to_contain_text("2 alarms, worst: ALARM")
 
 
 def test_bad_scenario_shows_the_message_at_its_field(console):
@@ -228,6 +237,9 @@ def test_bad_cycle_csv_shows_the_reason(console, tmp_path):
     expect(page.locator('#cy-table tr[data-name="ramp-test"]')).to_have_count(1)
     expect(page.locator("#cy-plot canvas")).to_have_count(1)
     c.shot("cycles")
+    page.click("#cy-delete")
+    page.click("#cy-delete")  # the second click confirms
+    expect(page.locator('#cy-table tr[data-name="ramp-test"]')).to_have_count(0)
 
 
 def test_schedule_editor_plots_before_saving(console):
@@ -323,6 +335,10 @@ def test_channel_picker_changes_chart_and_subscription(console):
     page.click("#chart-reset")
     expect(page.locator("#charts .chart-card")).to_have_count(5)
     page.wait_for_function("() => !window.__til.stats.subscribed.includes('pedal')")
+    # a lost live link is shown, and the page reconnects by itself
+    page.evaluate("() => { window.__til.socket.retryMs = 3000; window.__til.socket.ws.close(); }")
+    expect(page.locator("#link-badge")).to_have_text("LIVE LINK LOST: retrying")
+    expect(page.locator("#link-badge")).to_have_text("live: connected", timeout=STATE_TIMEOUT_MS)
 
 
 def test_calibration_view_without_the_api_says_so(console, backend):
@@ -364,7 +380,6 @@ def test_calibration_view_to_the_contract(console):
     c = console("operator", "live")
     page = c.page
     page.route(re.compile(r".*/api/calibrations.*"), handle)
-    page.on("dialog", lambda d: d.accept())
     c.go("calibration")
     page.fill("#cal-pedals", "0.3, 0.6")
     page.fill("#cal-shifts", "1-2, 2-3")
@@ -378,6 +393,9 @@ def test_calibration_view_to_the_contract(console):
     expect(page.locator("#cal-plot canvas")).to_have_count(1)
     expect(page.locator("#cal-apply")).to_be_enabled()
     c.shot("calibration")
+    page.click("#cal-apply")  # the first click arms it (no modal dialog: it would block the E-stop)
+    expect(page.locator("#cal-apply")).to_contain_text("Click again")
+    assert not any(p.endswith("/apply") for p, _ in posted)
     page.click("#cal-apply")
     expect(page.locator("#cal-apply")).to_have_text("Applied")
     assert ("/calibrations/7/apply", None) in posted

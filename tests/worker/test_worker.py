@@ -5,6 +5,7 @@ import pytest
 
 from rt_worker import safety, scenario, sim
 from rt_worker.signals import as_records
+from rt_worker.worker.ipc import MemoryPublisher
 from rt_worker.worker.runner import ALLOWED, STATES, StateMachine, WorkerRun
 
 SCENARIO = "shift-quality"   # tip-in / tip-out: shifts, torque cuts, CAN traffic both ways
@@ -55,24 +56,9 @@ def test_realtime_clock_gives_the_same_trace_as_batch(batch_run):
     assert t["ticks"] >= 8000 and t["p50_us"] is not None and t["max_us"] >= t["p50_us"]
 
 
-class _Blocks:
-    def __init__(self):
-        self.blocks, self.stats = [], {}
-
-    def publish_block(self, rows, wait_s=0.0):
-        self.blocks.append(np.array(rows))
-        return True
-
-    def publish_can(self, frames):
-        return True
-
-    def publish_event(self, ev):
-        return True
-
-
 def test_batch_clock_runs_blocks_of_the_til_sim_step_and_publishes_every_tick(reference, batch_run):
     stepped, _ = batch_run
-    pub = _Blocks()
+    pub = MemoryPublisher()
     run = WorkerRun(scenario.load(SCENARIO), "batch", "inprocess", DURATION_S, publisher=pub)
     try:
         summary = run.run()
@@ -83,7 +69,7 @@ def test_batch_clock_runs_blocks_of_the_til_sim_step_and_publishes_every_tick(re
     got = _rows(run, ref.size)
     for name in ref.dtype.names:
         np.testing.assert_array_equal(got[name], ref[name], err_msg=name)
-    rows = np.concatenate(pub.blocks)
+    rows = pub.rows
     assert len(rows) == summary["timing"]["ticks"] == stepped.s.tick  # every tick, teardown included, once
     np.testing.assert_array_equal(rows[:, 0], np.arange(1, len(rows) + 1) * sim.DT)
     assert max(len(b) for b in pub.blocks) == 100

@@ -4,7 +4,7 @@
 
 import { api } from "../api.js";
 import { staticPlot } from "../charts.js";
-import { $, clearMsg, el, fmt, showError, showOk } from "../dom.js";
+import { $, armed, clearMsg, el, fmt, showError, showOk } from "../dom.js";
 import { can } from "../store.js";
 
 const ACTIVE = new Set(["queued", "running"]);
@@ -123,8 +123,8 @@ function render(box, c) {
     const buttons = el("div", { class: "buttons" });
     const apply = el("button", { type: "button", class: "primary", id: "cal-apply", disabled: c.state !== "finished" || c.applied || null,
       title: c.state !== "finished" ? "available once the calibration has finished" : c.applied ? "already applied" : "use these cut settings from the next run on",
-      onclick: async () => {
-        if (!confirm(`Apply calibration ${c.id}? The torque-cut settings of the next runs change.`)) return;
+      onclick: async (e) => {
+        if (!armed(e.currentTarget, "Click again to apply (the next runs use it)")) return;
         try {
           await api(`/calibrations/${encodeURIComponent(c.id)}/apply`, { method: "POST" });
           showOk(msg, "Applied.");

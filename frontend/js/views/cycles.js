@@ -3,7 +3,7 @@
 
 import { api } from "../api.js";
 import { staticPlot } from "../charts.js";
-import { $, clearMsg, el, fmt, showError, showOk } from "../dom.js";
+import { $, armed, clearMsg, el, fmt, showError, showOk } from "../dom.js";
 import { can } from "../store.js";
 
 let selected = null;
@@ -50,8 +50,8 @@ async function preview(name) {
     box.append(plot);
     staticPlot(plot, { label: "time", unit: "s", values: c.time_s }, [{ label: "speed", unit: "km/h", values: c.speed_kmh }], { height: 320 });
     if (can("operator") && c.source === "user") {
-      box.append(el("div", { class: "buttons" }, el("button", { type: "button", class: "danger", id: "cy-delete", onclick: async () => {
-        if (!confirm(`Delete drive cycle ${name}?`)) return;
+      box.append(el("div", { class: "buttons" }, el("button", { type: "button", class: "danger", id: "cy-delete", onclick: async (e) => {
+        if (!armed(e.currentTarget, `Click again to delete ${name}`)) return;
         try {
           await api(`/cycles/${encodeURIComponent(name)}`, { method: "DELETE" });
           box.textContent = "";

@@ -40,8 +40,7 @@ export function hide() { charts?.setVisible(false); }
 export function onFrame(f, sub) { charts?.onFrame(f, sub); }
 
 // ------------------------------------------------------------------------------------------ controls
-function initControls() {
-  loadScenarios();
+function initControls() { // the scenario list is read by show(), each time the view is shown
   $("#run-start").addEventListener("click", startRun);
   $("#run-stop").addEventListener("click", stopRun);
   for (const form of document.querySelectorAll("#values-card .setval")) {
@@ -173,10 +172,12 @@ function renderAlarms(alarms) {
   }
 }
 
+// an alarm broadcast, or a trip from a run's summary (safety.trips: the limit, without value and time)
 export function alarmText(a) {
   if (a.text) return a.text;
   const unit = unitOf(a.channel);
   const lim = [a.low != null ? `low ${a.low}` : null, a.high != null ? `high ${a.high}` : null].filter(Boolean).join(", ");
+  if (a.value === undefined) return `${a.channel} tripped its limit (${lim} ${unit})`;
   return `${a.channel} = ${fmt(a.value, 3, unit)} (limit ${lim} ${unit}) at ${fmt(a.sim_time_s, 2, "s")}`;
 }
 

@@ -6,6 +6,7 @@ import { api, tokenUrl } from "../api.js";
 import { staticPlot } from "../charts.js";
 import { $, ACTIVE_STATES, clearMsg, copyText, el, fmt, fmtTime, showError, stateBadge } from "../dom.js";
 import { on, state, unitOf } from "../store.js";
+import { alarmText } from "./live.js";
 
 const PLOT_DEFAULT = ["vehicle_speed_kmh", "schedule_speed_kmh", "engine_speed_rpm", "gear"];
 let selected = null;
@@ -90,7 +91,7 @@ function summaryCards(s) {
   kv("sim / wall time", `${fmt(s.sim_time_s, 1, "s")} / ${fmt(s.wall_time_s, 1, "s")}`), kv("real-time factor", fmt(s.real_time_factor, 2))));
   const sf = s.teardown?.safety || s.safety || {};
   out.push(card("Safety", kv("safe stop", sf.safe_stop || "none"), kv("at rest", sf.at_rest ? "yes" : "no"),
-    kv("trips", (sf.trips || []).map((x) => (typeof x === "string" ? x : JSON.stringify(x))).join("; ") || "none"),
+    kv("trips", (sf.trips || []).map((x) => (typeof x === "string" ? x : `${String(x.level).toUpperCase()}: ${alarmText(x)}`)).join("; ") || "none"),
     kv("distance", fmt(s.distance_km, 3, "km")), kv("energy balance error", fmt((s.energy_balance_error ?? NaN) * 100, 3, "%"))));
   return out;
 }

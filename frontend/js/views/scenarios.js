@@ -3,7 +3,7 @@
 // from the backend is shown beside the field its `loc` names (the longest matching field path).
 
 import { api, locatedErrors } from "../api.js";
-import { $, clearMsg, el, parseJsonField, showError, showOk } from "../dom.js";
+import { $, armed, clearMsg, el, parseJsonField, showError, showOk } from "../dom.js";
 import { can } from "../store.js";
 import { loadScenarios as refreshRunPicker } from "./live.js";
 import { schedulePlot } from "./schedules.js";
@@ -109,7 +109,7 @@ function edit(sc) {
     buttons.append(el("button", { type: "button", class: "primary", id: "sc-save", onclick: () => save() }, sc.id ? "Save changes" : "Save new scenario"),
       el("button", { type: "button", id: "sc-validate", onclick: () => validate() }, "Validate"));
     buttons.append(el("button", { type: "button", id: "sc-apply-json", onclick: () => applyJson() }, "Apply JSON to the form"));
-    if (sc.id) buttons.append(el("button", { type: "button", class: "danger", id: "sc-delete", onclick: () => remove() }, "Delete"));
+    if (sc.id) buttons.append(el("button", { type: "button", class: "danger", id: "sc-delete", onclick: remove }, "Delete"));
   }
   if (can("operator") && sc.source !== "new") {
     buttons.append(el("button", { type: "button", id: "sc-copy", onclick: () => edit({ id: null, name: `${sc.name}-copy`,
@@ -277,8 +277,8 @@ function applyJson() {
   }
 }
 
-async function remove() {
-  if (!confirm(`Delete scenario ${current.name}? Its runs keep their copy.`)) return;
+async function remove(e) {
+  if (!armed(e.currentTarget, "Click again to delete (its runs keep their copy)")) return;
   try {
     await api(`/scenarios/${current.id}`, { method: "DELETE" });
     current = null;

@@ -3,7 +3,7 @@
 // empty list is the default: µ 1.0, grade 0 %) before anything is saved.
 
 import { api, locatedErrors } from "../api.js";
-import { $, clearMsg, el, fmtTime, showError, showOk } from "../dom.js";
+import { $, armed, clearMsg, el, fmtTime, showError, showOk } from "../dom.js";
 import { staticPlot } from "../charts.js";
 import { can } from "../store.js";
 
@@ -187,8 +187,8 @@ async function save() {
   }
 }
 
-async function remove() {
-  if (!confirm(`Delete schedule ${current.name}? Scenarios that name it will no longer validate.`)) return;
+async function remove(e) {
+  if (!armed(e.currentTarget, "Click again to delete (scenarios naming it stop validating)")) return;
   try {
     await api(`/schedules/${current.id}`, { method: "DELETE" });
     current = null;
