@@ -63,6 +63,8 @@ class ActiveRun:
     blocks: int = 0
     alarms: list = field(default_factory=list)
     last_timing: dict | None = None
+    scenario: str = ""
+    clock: str = ""
 
 
 class RunManager:
@@ -95,9 +97,9 @@ class RunManager:
                 s.flush()  # the run row first: the action refers to it (no ORM relationship orders them)
                 s.add(OperatorAction(run_id=run_id, user=user, action="start", detail={"clock": clock}))
                 s.commit()
-            self.active = ActiveRun(run_id, run_dir)
+            self.active = ActiveRun(run_id, run_dir, scenario=name, clock=clock)
         threading.Thread(target=self._load_and_start, args=(row,), name=f"start-{run_id}", daemon=True).start()
-        self.hub.publish_message({"type": "run", "id": run_id, "state": "loading", "scenario": name})
+        self.hub.publish_message({"type": "run", "id": run_id, "state": "loading", "scenario": name, "clock": clock})
         return row
 
     def _load_and_start(self, row: RunRow) -> None:
@@ -224,7 +226,8 @@ class RunManager:
             if ev["to"] not in ENDED:
                 run.state = ev["to"]
                 self._update(run.id, state=ev["to"], reason=ev.get("reason", ""))
-                self.hub.publish_message({"type": "run", "id": run.id, "state": ev["to"], "reason": ev.get("reason")})
+                self.hub.publish_message({"type": "run", "id": run.id, "state": ev["to"], "reason": ev.get("reason"),
+                                          "scenario": run.scenario, "clock": run.clock})
             else:
                 self._update(run.id, reason=ev.get("reason", ""))
         elif kind == "alarm":
@@ -273,11 +276,14 @@ class RunManager:
         finally:
             self.hub.flush()  # the last, partly filled bucket of the live view
             self.active = None
+            if summary is not None:  # the alarm events with their values and times, for the archive view
+                summary = {**summary, "alarms": run.alarms}
             fields = {"state": state, "ended_at": now(), "summary": finite(summary)}
             if lost_reason is not None:
                 fields["reason"] = lost_reason
             self._update(run.id, **fields)
-            self.hub.publish_message({"type": "run", "id": run.id, "state": state,
+            self.hub.publish_message({"type": "run", "id": run.id, "state": state, "scenario": run.scenario,
+                                      "clock": run.clock,
                                       "reason": lost_reason or (summary or {}).get("events", [{}])[-1].get("reason")})
 
     def _update(self, run_id: str, **fields) -> None:

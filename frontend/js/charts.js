@@ -279,7 +279,8 @@ export function staticPlot(container, x, series, { height = 260, dots = false, z
   const opts = {
     width: Math.max(240, container.clientWidth), height,
     cursor: { drag: { x: zoom, y: false } },
-    scales: { x: { time: false, ...(dots ? { range: (u, lo, hi) => [lo - 0.5, hi + 0.5] } : {}) } },
+    // categories (dots): a fixed range around 0..n-1, also for a single one (uPlot widens a zero-width range)
+    scales: { x: { time: false, ...(dots ? { auto: false, range: () => [-0.5, x.values.length - 0.5] } : {}) } },
     axes: [xAxis, ...unitAxes(units)],
     series: [{ label: x.label }, ...series.map((s, i) => {
       const color = s.color || COLORS[i % COLORS.length];

@@ -8,6 +8,8 @@ what the page shows and counts (window.__til.stats)."""
 import base64
 import json
 import re
+import shutil
+import uuid
 from pathlib import Path
 
 import httpx
@@ -16,6 +18,7 @@ import pytest
 from playwright.sync_api import Page, expect, sync_playwright
 
 from backend.services.live import encode_frame
+from rt_worker.params import PARAMS_DIR
 
 CHROMIUM = Path("/usr/bin/chromium")
 SHOTS = Path(__file__).resolve().parents[2] / "artifacts" / "screenshots"
@@ -354,6 +357,51 @@ def test_calibration_view_without_the_api_says_so(console, backend):
     c.shot("calibration-api")
 
 
+@pytest.fixture
+def scratch_param_set():
+    """A copy of the reference parameter set for a calibration to apply to (removed afterwards): the shipped
+    one is never written by a test."""
+    name = f"test-console-cal-{uuid.uuid4().hex[:8]}"
+    shutil.copytree(PARAMS_DIR / "reference", PARAMS_DIR / name)
+    try:
+        yield name
+    finally:
+        shutil.rmtree(PARAMS_DIR / name, ignore_errors=True)
+
+
+def test_calibration_from_the_page_runs_applies_and_cancels(console, scratch_param_set):
+    c = console("operator", "calibration")
+    page = c.page
+    table = PARAMS_DIR / scratch_param_set / "torque_cut.json"
+    before = table.read_bytes()
+    page.select_option("#cal-paramset", scratch_param_set)
+    page.select_option("#cal-search", "reduced")
+    page.fill("#cal-shifts", "1-2")
+    page.fill("#cal-pedals", "0.6, 0.6")  # the backend's 422: distinct pedals
+    page.click("#cal-start")
+    expect(page.locator("#cal-msg")).to_contain_text("distinct")
+    page.fill("#cal-pedals", "0.6")
+    page.click("#cal-start")
+    expect(page.locator("#cal-state")).to_have_text(re.compile("queued|running"))
+    expect(page.locator("#cal-apply")).to_be_disabled()
+    expect(page.locator("#cal-state")).to_have_text("finished", timeout=START_TIMEOUT_MS)
+    expect(page.locator("#cal-cases tbody tr")).to_have_count(1)
+    expect(page.locator("#cal-cases")).to_contain_text("1-2")
+    expect(page.locator("#cal-plot canvas")).to_have_count(1)
+    assert table.read_bytes() == before  # nothing written before Apply
+    page.click("#cal-apply")
+    page.click("#cal-apply")
+    expect(page.locator("#cal-applied")).to_be_visible()
+    assert table.read_bytes() != before
+    c.shot("calibration")
+    applied = table.read_bytes()
+    page.click("#cal-start")  # a second one, cancelled from the page: nothing changes
+    page.click("#cal-cancel")
+    expect(page.locator("#cal-state")).to_have_text("cancelled", timeout=120_000)
+    expect(page.locator("#cal-apply")).to_be_disabled()
+    assert table.read_bytes() == applied
+
+
 def test_calibration_view_to_the_contract(console):
     """The calibration API as the issue specifies it, answered by the test (page.route), so the view is
     checked against the contract whether or not the backend has it yet."""
@@ -385,14 +433,15 @@ def test_calibration_view_to_the_contract(console):
     page.fill("#cal-shifts", "1-2, 2-3")
     page.click("#cal-start")
     expect(page.locator("#cal-state")).to_have_text("running")
-    assert json.loads(posted[0][1]) == {"pedals": [0.3, 0.6], "shifts": ["1-2", "2-3"]}
+    assert json.loads(posted[0][1]) == {"pedals": [0.3, 0.6], "shifts": ["1-2", "2-3"], "parameter_set": "reference",
+                                        "search": "full"}
     expect(page.locator("#cal-apply")).to_be_disabled()  # not before it finished
     job.update(state="finished", progress={"done": 4, "total": 4}, result={"wall_time_s": 42.0, "cases": cases})
     expect(page.locator("#cal-state")).to_have_text("finished", timeout=10_000)  # the view polls
     expect(page.locator("#cal-cases tbody tr")).to_have_count(4)
     expect(page.locator("#cal-plot canvas")).to_have_count(1)
     expect(page.locator("#cal-apply")).to_be_enabled()
-    c.shot("calibration")
+    c.shot("calibration-contract")
     page.click("#cal-apply")  # the first click arms it (no modal dialog: it would block the E-stop)
     expect(page.locator("#cal-apply")).to_contain_text("Click again")
     assert not any(p.endswith("/apply") for p, _ in posted)
