@@ -116,11 +116,15 @@ def step(p, gp, cp, x, cmd, cap, selector, gear_request, engine_torque_nm, w_pum
                 x[S_POWER_ON] = 1.0 if t_in > p.power_on_threshold_nm else 0.0
         if x[S_PHASE] > 0.0:
             _shift(p, gp, x, cmd, cap, t_in, w_turbine, w_carrier, dt)
-    # converter lock-up
+    # converter lock-up: applied on a ramp; opened on the same ramp during a shift (a dump at the shift's start
+    # unloads the engine at once and leaves an output-torque hole in the torque phase that no cut can fill),
+    # and at once where lock-up is not allowed at all (low gear or speed, not in D)
     lu = 0.0
-    if (x[S_PHASE] == 0.0 and x[S_GEAR] >= p.lockup_min_gear and sel == 3
-            and w_turbine * RPM > p.lockup_min_turbine_rpm):
+    allowed = x[S_GEAR] >= p.lockup_min_gear and sel == 3 and w_turbine * RPM > p.lockup_min_turbine_rpm
+    if allowed and x[S_PHASE] == 0.0:
         lu = min(x[S_LOCKUP_CMD] + dt / p.lockup_ramp_s, 1.0)
+    elif allowed:
+        lu = max(x[S_LOCKUP_CMD] - dt / p.lockup_ramp_s, 0.0)
     x[S_LOCKUP_CMD] = lu
     cmd[gb.E_LOCKUP] = lu
     if lu <= 0.0:
