@@ -3,6 +3,7 @@ as it was. Runs on a copy of the reference parameter set (removed afterwards), n
 
 from __future__ import annotations
 
+import json
 import shutil
 import time
 import uuid
@@ -11,11 +12,16 @@ import pytest
 
 from rt_worker.params import PARAMS_DIR
 
+# the hand-set stand-in, so the comparison does not depend on whether a calibrated table is shipped
+STAND_IN = {"_comment": "hand-set stand-in (rows 1-2..5-6)", "pedal": [0.2, 0.4, 0.6, 0.8, 1.0],
+            "depth_frac": [[0.3] * 5] * 5, "start_s": [[0.0] * 5] * 5, "ramp_out_s": [[0.1] * 5] * 5}
+
 
 @pytest.fixture
 def param_set():
     name = f"test-cal-{uuid.uuid4().hex[:8]}"
     shutil.copytree(PARAMS_DIR / "reference", PARAMS_DIR / name)
+    (PARAMS_DIR / name / "torque_cut.json").write_text(json.dumps(STAND_IN, indent=2) + "\n")
     try:
         yield name
     finally:
