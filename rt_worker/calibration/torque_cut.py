@@ -5,7 +5,8 @@ simulating each shift and minimising a shift-quality cost.
 One case = one upshift g -> g+1 at one pedal p:
     scenario   pedal held at p, gear g held (force_gear) from the start at a speed a little below the shift
                map's upshift line v_line(g, p) (ecu.upshift_speed_kmh over shift_pedal), by as much as the car
-               gains in settle_s (1 s); then the ECU is made to ask for g+1 (force_gear g+1, held after), so
+               gains in the settle time (SearchSettings.settle_for: 1 s, 3 s below pedal 0.5); then the ECU
+               is made to ask for g+1 (force_gear g+1, held after), so
                the shift runs at the line's speed whether or not the car could reach it (at low pedal in 4th
                and 5th the road load wins: left to the map these upshifts never come). Recorded at
                SearchSettings.rate_hz (2 kHz); the run stops once the shift and the cut's ramp-out are over
@@ -96,7 +97,14 @@ class SearchSettings:
     min_steps: tuple = (0.01, 0.005, 0.01)    # stop once every step is below these
     max_evals: int = 60                       # simulations per case, seeds and grid included
     rate_hz: float = 2000.0                   # recording rate of the case runs
-    settle_s: float = 1.0                     # held in the old gear before the shift
+    settle_s: float = 1.0                     # held in the old gear before the shift ...
+    settle_low_pedal_s: float = 3.0           # ... and below low_pedal: the start-up driveline ringing (~4-5 Hz,
+    low_pedal: float = 0.5                    # lightly damped) must be gone, or at 10-20 N m its trough in the
+                                              # torque phase reads as a tie-up (3-4 at pedal 0.2 did at 1 s);
+                                              # at high pedal 3 s in the old gear runs far past the line
+
+    def settle_for(self, pedal: float) -> float:
+        return self.settle_low_pedal_s if pedal < self.low_pedal else self.settle_s
 
 
 REDUCED_SEARCH = SearchSettings(depth_grid=(0.2, 0.4), start_grid=(0.0,), ramp_grid=(0.05, 0.2),
@@ -185,6 +193,7 @@ class _Case:
         self.ratios, self.fd = v["gearbox"]["gear_ratios"], v["gearbox"]["final_drive"]
         ecu = v["ecu"]
         self.v_line = float(np.interp(self.pedal, ecu["shift_pedal"], ecu["upshift_speed_kmh"][self.g - 1]))
+        self.settle = settings.settle_for(self.pedal)
         self.v0 = self._approach()
         self._snapshot = None
 
@@ -196,7 +205,7 @@ class _Case:
              "description": f"power-on upshift {self.shift} at pedal {self.pedal:g} (torque-cut calibration)",
              "parameter_set": self.param_set,
              "profile": {"pedal": [[0.0, self.pedal], [1.0, self.pedal]], "selector": [[0.0, "D"]]},
-             "duration_s": self.s.settle_s + (MAX_SHIFT_S if shift_at is not None else 0.0),
+             "duration_s": self.settle + (MAX_SHIFT_S if shift_at is not None else 0.0),
              "initial": {"speed_kmh": v0, "gear": self.g},
              "events": events,
              "recording": {"rate_hz": self.s.rate_hz}}
@@ -228,12 +237,12 @@ class _Case:
         from rt_worker import scenario, sim
 
         if not resume:
-            sc = scenario.parse(self.scenario_dict(self.v0, table, self.s.settle_s))
+            sc = scenario.parse(self.scenario_dict(self.v0, table, self.settle))
             return sim.Simulation(sc, params=self.params_with(table))
         if self._snapshot is None:
-            sc = scenario.parse(self.scenario_dict(self.v0, None, self.s.settle_s))
+            sc = scenario.parse(self.scenario_dict(self.v0, None, self.settle))
             snap = sim.Simulation(sc, params=self.base)
-            snap.advance(int(round(self.s.settle_s / sim.DT)))   # the force_gear event is on the next tick
+            snap.advance(int(round(self.settle / sim.DT)))   # the force_gear event is on the next tick
             self._snapshot = snap
         snap = self._snapshot
         s = copy.deepcopy(snap, memo={id(snap.params): snap.params})  # the parameters are read-only

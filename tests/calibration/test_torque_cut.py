@@ -203,3 +203,15 @@ def test_search_runs_resume_the_shift_bit_for_bit(param_set):
         ta, tb = a.pop("_trace"), b.pop("_trace")
         assert a == b
         assert np.array_equal(ta.view(np.float64), tb.view(np.float64), equal_nan=True)
+
+
+def test_every_upshift_beats_no_cut_and_stand_in_without_flare_or_tie_up(param_set):
+    """All five upshifts with the full search, at the two ends of the low-to-mid pedal range where the start-up
+    ringing and the weak hand-over torque made it hardest (the full 5 x 5 grid is the benchmark's)."""
+    w = tc.CostWeights()
+    r = calibrate([0.2, 0.8], None, param_set=str(param_set), workers=2)
+    assert sorted({c["shift"] for c in r["cases"]}) == ["1-2", "2-3", "3-4", "4-5", "5-6"]
+    for c in r["cases"]:
+        where = f"{c['shift']} at {c['pedal']}"
+        assert c["cost_calibrated"] < c["cost_no_cut"] and c["cost_calibrated"] < c["cost_standin"], where
+        assert c["flare_rpm"] <= w.flare_max_rpm and not c["tie_up"], where

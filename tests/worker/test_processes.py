@@ -61,7 +61,8 @@ def test_udp_bench_gives_the_in_process_trace_within_tolerance(can_bus):
     got = as_records(run.s.trace[: ref.size])
     assert summary["state"] == "finished" and summary["bench_link"]["lost"] == 0
     assert summary["can"]["ecu"]["received"] > 500 and summary["can"]["tcu"]["received"] > 500
-    assert summary["shifts"] >= 2 and abs(summary["energy_balance_error"]) < 1e-3
+    assert summary["shifts"] >= 1 and np.any(got["torque_cut_nm"] > 0.0)  # a shift with its cut, over CAN
+    assert abs(summary["energy_balance_error"]) < 1e-3
     assert np.sqrt(np.mean((got["vehicle_speed_kmh"] - ref["vehicle_speed_kmh"]) ** 2)) < 0.2
     assert np.sqrt(np.mean((got["engine_speed_rpm"] - ref["engine_speed_rpm"]) ** 2)) < 20.0
     assert np.mean(got["gear"] == ref["gear"]) > 0.98

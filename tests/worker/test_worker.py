@@ -39,7 +39,8 @@ def test_stepped_worker_is_bit_identical_to_til_sim(reference, batch_run):
     run, summary = batch_run
     ref = reference.trace
     got = _rows(run, ref.size)
-    assert summary["shifts"] >= 2 and summary["can"]["ecu"]["received"] > 500     # real traffic both ways
+    assert summary["can"]["ecu"]["received"] > 500     # real traffic both ways
+    assert summary["shifts"] >= 1 and np.any(got["torque_cut_nm"] > 0.0)  # a shift with a cut the TCU asked for
     for name in ref.dtype.names:
         np.testing.assert_array_equal(got[name], ref[name], err_msg=name)
     assert summary["state"] == "finished"
