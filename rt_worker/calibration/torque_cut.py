@@ -135,21 +135,10 @@ def shift_cost(m: dict, ref: dict, w: CostWeights = CostWeights()) -> tuple[floa
 
 
 def _interp(x: float, xp, fp) -> float:
-    """ecu/engine.interp in Python, same operations (so a breakpoint gives its value exactly)."""
-    n = len(xp)
-    if x <= xp[0]:
-        return float(fp[0])
-    if x >= xp[n - 1]:
-        return float(fp[n - 1])
-    lo, hi = 0, n - 1
-    while hi - lo > 1:
-        mid = (lo + hi) >> 1
-        if xp[mid] <= x:
-            lo = mid
-        else:
-            hi = mid
-    w = (x - xp[lo]) / (xp[hi] - xp[lo])
-    return float(fp[lo] + w * (fp[hi] - fp[lo]))
+    """The ECU's own lookup (rt_worker/model/engine.interp), so a table point is what the ECU will read."""
+    from rt_worker.model.engine import interp
+
+    return float(interp(float(x), np.asarray(xp, dtype=np.float64), np.asarray(fp, dtype=np.float64)))
 
 
 def table_point(table: dict, shift: str, pedal: float) -> dict:

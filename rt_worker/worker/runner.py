@@ -277,13 +277,9 @@ class WorkerRun:
                     pub.publish_event({"type": "timing", "sim_time_s": tick * sim.DT, **lat.summary()})
             tick += 1
             s.tick = tick
-            if ss[safety.S_ACTIVE] != 0.0 and self.sm.state == "running":
-                self.sm.to("stopping", safety.REASONS[int(ss[safety.S_REASON])], tick * sim.DT)
-                limit_ticks = tick + int(TEARDOWN_LIMIT_S / sim.DT)
+            limit_ticks = self._after_step(tick, limit_ticks)
             if ss[safety.S_DONE] != 0.0:
                 break
-            if tick >= limit_ticks:
-                raise RuntimeError(f"safe stop did not reach rest within {TEARDOWN_LIMIT_S} s")
         if pub is not None and (tick % BLOCK_TICKS):
             pub.publish_block(ring[: tick % BLOCK_TICKS], wait_s)
         if pub is not None:
@@ -304,6 +300,17 @@ class WorkerRun:
         if tick == n_end and st.s[safety.S_ACTIVE] == 0.0:
             self._scenario_summary = self.s.summary(time.perf_counter() - self._t0)
             safety.begin(st, safety.R_END)
+
+    def _after_step(self, tick: int, limit_ticks: int) -> int:
+        """After steps, on every clock: a safe stop that began moves the run to stopping and gives the teardown
+        its time limit; one that overran it is a fault. Returns the (possibly new) limit."""
+        ss = self.s.safety_state.s
+        if ss[safety.S_ACTIVE] != 0.0 and self.sm.state == "running":
+            self.sm.to("stopping", safety.REASONS[int(ss[safety.S_REASON])], tick * sim.DT)
+            limit_ticks = tick + int(TEARDOWN_LIMIT_S / sim.DT)
+        if ss[safety.S_DONE] == 0.0 and tick >= limit_ticks:
+            raise RuntimeError(f"safe stop did not reach rest within {TEARDOWN_LIMIT_S} s")
+        return limit_ticks
 
     def _loop_blocks(self, poll, heartbeat) -> None:
         """The batch clock with the in-process bench: sim.run_ticks a block at a time (see the docstring)."""
@@ -327,13 +334,9 @@ class WorkerRun:
             s.tick = tick
             if ss[safety.S_NEW_TRIPS] != 0.0:
                 self._report_trips(tick - 1)
-            if ss[safety.S_ACTIVE] != 0.0 and self.sm.state == "running":
-                self.sm.to("stopping", safety.REASONS[int(ss[safety.S_REASON])], tick * sim.DT)
-                limit_ticks = tick + int(TEARDOWN_LIMIT_S / sim.DT)
+            limit_ticks = self._after_step(tick, limit_ticks)
             if ss[safety.S_DONE] != 0.0:
                 break
-            if tick >= limit_ticks:
-                raise RuntimeError(f"safe stop did not reach rest within {TEARDOWN_LIMIT_S} s")
         reason = int(ss[safety.S_REASON])
         self.sm.to(END_STATE[reason], f"{safety.REASONS[reason]}; at rest", tick * sim.DT)
 
