@@ -1,7 +1,8 @@
 # Lab deployment (DESIGN 1): the backend (REST/WebSocket console, catalog, archives) and the real-time
-# worker as two services from one image (Dockerfile). The backend reaches the worker over ZeroMQ on the
-# compose network; only the console's port 8000 is published. First start: the admin token is written to
-# ./data/admin-token (mode 0600).
+# worker as two services from one image (Dockerfile). The worker sits on an internal network that only the
+# backend joins (no route out, nothing published), and even there it answers only the holder of the link's
+# CURVE keys (the worker-keys volume, made 0700 by whichever service starts first). Only the console's port
+# 8000 is published. First start: the admin token is written to ./data/admin-token (mode 0600).
 
 services:
   backend:
@@ -10,19 +11,25 @@ services:
     command: ["til", "serve", "--host", "0.0.0.0", "--data", "/data",
               "--worker-command-address", "tcp://rt_worker:5555",
               "--worker-trace-address", "tcp://rt_worker:5556"]
+    environment:
+      TIL_WORKER_KEYS_DIR: /keys
     ports:
       - "8000:8000"
     volumes:
       - ./data:/data
+      - worker-keys:/keys
     depends_on:
       - rt_worker
     networks:
-      - til
+      - console
+      - worker
 
   rt_worker:
     image: til:latest
-    command: ["til", "worker", "--serve", "--command-address", "tcp://0.0.0.0:5555",
-              "--trace-address", "tcp://0.0.0.0:5556"]
+    command: ["til", "worker", "--serve", "--keys", "/keys", "--lock-file", "/tmp/til-worker.lock",
+              "--command-address", "tcp://0.0.0.0:5555", "--trace-address", "tcp://0.0.0.0:5556"]
+    volumes:
+      - worker-keys:/keys
     # the 4 kHz loop busy-waits on a core of its own (cpuset; keep it off the backend's cores with the
     # backend's own cpuset on a bigger host) and may raise its scheduling priority (SYS_NICE: chrt/SCHED_FIFO)
     cap_add:
@@ -32,7 +39,12 @@ services:
       rtprio: 99
       memlock: -1
     networks:
-      - til
+      - worker
 
 networks:
-  til: {}
+  console: {}
+  worker:
+    internal: true
+
+volumes:
+  worker-keys: {}

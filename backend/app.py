@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import os
 from contextlib import asynccontextmanager
 from pathlib import Path
 
@@ -12,9 +13,11 @@ from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 
 from backend import auth
+from backend.api.finite_json import FiniteJSON
 from backend.api.routes import (
     calibrations,
     cycles,
+    estop,
     health,
     live,
     parameter_sets,
@@ -29,7 +32,7 @@ from backend.schemas import ERRORS
 from backend.services.calibration import CalibrationManager
 from backend.services.catalog import BodyError, NotFound
 from backend.services.live import LiveHub
-from backend.services.runs import Conflict, RunManager, software_version
+from backend.services.runs import Conflict, InsufficientStorage, RunManager, software_version
 from backend.services.worker_link import WorkerLink, WorkerUnavailable
 from backend.settings import Settings
 
@@ -50,6 +53,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             made = auth.bootstrap_admin(s, settings.data_dir)
         if made is not None:
             print(f"til serve: admin token written to {made.resolve()} (mode 0600)", flush=True)
+        auth.ticket_key(settings.data_dir)  # the download tickets' secret, made (0600) on the first start
+        # applied calibrations live in DATA, over maps/params (rt_worker/paramset.py); the spawned worker inherits it
+        os.environ["TIL_PARAMS_OVERLAY"] = str((settings.data_dir / "params").resolve())
         hub = LiveHub(asyncio.get_running_loop())
         rerun_server = None
         if settings.rerun_live:
@@ -62,10 +68,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             return WorkerLink(command_address=settings.worker_command_address,
                               trace_address=settings.worker_trace_address, watchdog_s=settings.worker_watchdog_s,
                               heartbeat_s=settings.heartbeat_s, lost_after_s=settings.worker_lost_after_s,
-                              log_path=settings.data_dir / "worker.log", on_trace=on_trace, on_lost=on_lost)
+                              log_path=settings.data_dir / "worker.log", keys_dir=settings.keys_dir,
+                              on_trace=on_trace, on_lost=on_lost)
 
         manager = RunManager(db, settings.runs_dir, hub, link, settings.load_timeout_s, settings.archive_rates_hz,
-                             rerun_server.url if rerun_server else None)
+                             rerun_server.url if rerun_server else None, settings.min_free_disk_bytes)
         app.state.settings, app.state.db, app.state.hub, app.state.manager = settings, db, hub, manager
         app.state.calibrations = CalibrationManager(db, settings.calibration_workers, settings.calibration_cluster)
         await asyncio.to_thread(manager.link.start)  # spawning and greeting the worker takes a moment
@@ -82,6 +89,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                   description="Transmission-in-the-loop test cell: scenarios, drive cycles, schedules, runs and "
                               "their archives. Every route needs `Authorization: Bearer <token>` except "
                               "/api/health; roles viewer < operator < admin.")
+
+    # added first, so it runs inside limit_body: a body too long by its length is refused before it is read
+    app.add_middleware(FiniteJSON, max_bytes=MAX_BODY_BYTES)
 
     @app.middleware("http")
     async def limit_body(request: Request, call_next):
@@ -102,12 +112,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def _conflict(_: Request, e: Conflict):
         return JSONResponse({"detail": str(e)}, status_code=409)
 
+    @app.exception_handler(InsufficientStorage)
+    async def _no_space(_: Request, e: InsufficientStorage):
+        return JSONResponse({"detail": str(e)}, status_code=507)
+
     @app.exception_handler(WorkerUnavailable)
     async def _no_worker(_: Request, e: WorkerUnavailable):
         return JSONResponse({"detail": f"worker unavailable: {e}"}, status_code=503)
 
     app.include_router(health.router, prefix="/api")
-    for r in (signals, parameter_sets, cycles, scenarios, schedules, runs, calibrations, tokens, live):
+    for r in (signals, parameter_sets, cycles, scenarios, schedules, runs, estop, calibrations, tokens, live):
         app.include_router(r.router, prefix="/api", responses=ERRORS)
     app.include_router(tokens.me_router, prefix="/api", responses=ERRORS)
     vendor = FRONTEND / "node_modules"

@@ -23,11 +23,22 @@ ERRORS = {code: {"model": ErrorOut, "description": text} for code, text in {
     503: "no worker to run it"}.items()}
 
 
+class EstopState(BaseModel):
+    latched: bool
+    by: str | None = None
+    at: str | None = Field(None, description="ISO 8601 UTC time of the latching press")
+    reason: str | None = None
+
+
 class Health(BaseModel):
-    status: Literal["ok", "degraded"]
+    status: Literal["ok", "degraded"] = Field(description="degraded: no worker, or a fault of the backend's own "
+                                                          "(see faults) since the last run filed whole")
     version: str
     worker: dict
     active_run: str | None
+    estop_latched: bool
+    estop: EstopState
+    faults: list[dict] = Field(default_factory=list)
     live: dict
 
 
@@ -40,8 +51,10 @@ class SignalOut(BaseModel):
 
 class ParameterSetSummary(BaseModel):
     name: str
-    sha256: str
+    sha256: str = Field(description="of everything loaded, overlays included")
     components: list[str]
+    overlaid: list[str] = Field(default_factory=list, description="components read from the overlay "
+                                "DATA/params/<set>/ (an applied calibration) instead of maps/params/<set>/")
 
 
 class ParameterSetOut(ParameterSetSummary):
@@ -135,6 +148,19 @@ class StopOut(BaseModel):
     effective: bool
     state: str | None = None
     detail: str = ""
+    latched: bool = False
+
+
+class TicketIn(Strict):
+    kind: Literal["mcap", "rrd", "mf4", "csv"]
+    rate_hz: float = Field(100.0, gt=0, le=4000, allow_inf_nan=False, description="CSV: rows per second [Hz]")
+    channels: list[str] | None = Field(None, max_length=200, description="CSV: channel names (default: all)")
+
+
+class TicketOut(BaseModel):
+    url: str = Field(description="the file's URL with its ticket, relative to the server")
+    kind: str
+    expires_at: datetime
 
 
 class SetIn(Strict):

@@ -27,6 +27,9 @@ LIBRARY = {
     "wltc3a": "wltc_3a.csv",
 }
 
+# the longest run a scenario may ask for (Scenario.duration_s): a cycle beyond it would make the worker size
+# its schedule for it (t = 1e9 s asked for 32 TiB)
+MAX_DURATION_S = 36000.0
 UNITS = {"km/h": KMH_MPS, "kmh": KMH_MPS, "m/s": 1.0, "mps": 1.0, "mph": MPH_MPS}
 TIME_COLUMNS = ("time_s", "t_s", "time", "cycsecs")
 # Columns whose name carries the unit; `speed` alone needs speed_unit.
@@ -51,6 +54,8 @@ class DriveCycle:
             raise ValueError("time_s and speed_mps must be 1-D arrays of equal length >= 2")
         if t[0] != 0.0 or np.any(np.diff(t) <= 0.0) or not np.all(np.isfinite(t)):
             raise ValueError("time_s must start at 0 and be strictly increasing")
+        if t[-1] > MAX_DURATION_S:
+            raise ValueError(f"time_s ends at {t[-1]:g} s, beyond the {MAX_DURATION_S:g} s (10 h) a cycle may last")
         if not np.all(np.isfinite(v)) or np.any(v < 0.0):
             raise ValueError("speed_mps must be finite and >= 0")
         t.flags.writeable = False  # frozen means frozen: no one edits a shared schedule in place
@@ -164,4 +169,7 @@ def _parse(text: str, name: str, label: str, speed_unit: str | None) -> DriveCyc
     if bad.size:
         k = bad[0] + 1
         raise fail(data[k][0], f"time {t[k]:g} s is not after the previous {t[k - 1]:g} s")
+    if t[-1] > MAX_DURATION_S:
+        k = int(np.argmax(t > MAX_DURATION_S))
+        raise fail(data[k][0], f"time {t[k]:g} s is beyond the {MAX_DURATION_S:g} s (10 h) a cycle may last")
     return DriveCycle(name=name, time_s=t, speed_mps=v * UNITS[unit], source=label)

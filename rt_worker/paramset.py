@@ -1,12 +1,18 @@
 """A parameter set: one JSON file per component under maps/params/<set>/, validated against each
 component's metadata table, plus the ETP crank-angle maps. Produces the numba-ready parameter tuples of
 the model side and of the simulated bench, and a hash that identifies exactly what was loaded.
+
+Overlays: results (an applied calibration) are data, not source. When the environment variable
+TIL_PARAMS_OVERLAY names a folder (the backend sets it to DATA/params), a file <folder>/<set>/<component>.json
+there replaces the same file of maps/params/<set>/ for a set loaded by name, validated the same way; the
+sha256 of the set covers what was loaded, overlays included.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -37,6 +43,9 @@ COMPONENTS = {
 ETP_MAPS = MAPS_DIR / "etp" / "etp_maps.json"
 
 
+OVERLAY_ENV = "TIL_PARAMS_OVERLAY"
+
+
 @dataclass(frozen=True)
 class ParameterSet:
     name: str
@@ -44,23 +53,46 @@ class ParameterSet:
     bench: BenchParams
     values: dict          # component -> key -> value, as loaded (overrides applied)
     sha256: str
+    overlaid: tuple[str, ...] = ()  # the components read from the overlay folder
 
 
 def list_sets() -> list[str]:
     return sorted(p.name for p in PARAMS_DIR.iterdir() if p.is_dir())
 
 
-def load_components(name_or_dir: str | Path = "reference", overrides: dict | None = None):
-    """(folder, raw values, validated tuples) of every component of a set, without the ETP maps."""
+def overlay_folder(name: str) -> Path | None:
+    """The overlay folder of a named set (TIL_PARAMS_OVERLAY/<name>), None when no overlay is configured."""
+    root = os.environ.get(OVERLAY_ENV)
+    return Path(root) / name if root else None
+
+
+def _set_folder(name_or_dir: str | Path) -> tuple[Path, Path | None]:
+    """(the set's folder, its overlay folder or None): a folder given as a path has no overlay."""
     folder = Path(name_or_dir)
-    if not folder.is_dir():
-        folder = PARAMS_DIR / str(name_or_dir)
+    if folder.is_dir():
+        return folder, None
+    folder = PARAMS_DIR / str(name_or_dir)
     if not folder.is_dir():
         raise ParamError(f"parameter set '{name_or_dir}' not found (known: {', '.join(list_sets())})")
-    raw = {stem: read_json(folder / f"{stem}.json") for stem in COMPONENTS}
-    extra = sorted(p.stem for p in folder.glob("*.json") if p.stem not in COMPONENTS)
-    if extra:
-        raise ParamError(f"{folder / (extra[0] + '.json')}: not a component (known: {', '.join(COMPONENTS)})")
+    return folder, overlay_folder(str(name_or_dir))
+
+
+def component_files(name_or_dir: str | Path = "reference") -> dict[str, Path]:
+    """The file each component is read from: the overlay's where it has one, else the set's own."""
+    folder, overlay = _set_folder(name_or_dir)
+    for where in (folder, overlay):
+        extra = sorted(p.stem for p in where.glob("*.json") if p.stem not in COMPONENTS) if where else []
+        if extra:
+            raise ParamError(f"{where / (extra[0] + '.json')}: not a component (known: {', '.join(COMPONENTS)})")
+    return {stem: overlay / f"{stem}.json" if overlay and (overlay / f"{stem}.json").is_file()
+            else folder / f"{stem}.json" for stem in COMPONENTS}
+
+
+def load_components(name_or_dir: str | Path = "reference", overrides: dict | None = None):
+    """(folder, raw values, validated tuples) of every component of a set, without the ETP maps."""
+    folder, _ = _set_folder(name_or_dir)
+    files = component_files(name_or_dir)
+    raw = {stem: read_json(path) for stem, path in files.items()}
     for dotted, value in (overrides or {}).items():
         comp, _, key = dotted.partition(".")
         if comp not in raw:
@@ -70,7 +102,7 @@ def load_components(name_or_dir: str | Path = "reference", overrides: dict | Non
         raw[comp][key] = value
     tuples = {}
     for stem, (spec, check) in COMPONENTS.items():
-        src = str(folder / f"{stem}.json")
+        src = str(files[stem])
         tuples[stem] = spec.build(raw[stem], src)
         if check is not None:
             check(tuples[stem], src)
@@ -98,4 +130,5 @@ def load(name_or_dir: str | Path = "reference", overrides: dict | None = None,
                         gb.inertias(gp, ip.rotor_inertia_kg_m2, tuples["torque_converter"].pump_inertia_kg_m2),
                         g_in, etp.g_c, etp.g_c_misfire)
     blob = json.dumps(raw, sort_keys=True).encode() + etp_path.read_bytes()
-    return ParameterSet(folder.name, model, bench, raw, hashlib.sha256(blob).hexdigest())
+    overlaid = tuple(stem for stem, path in component_files(name_or_dir).items() if path.parent != folder)
+    return ParameterSet(folder.name, model, bench, raw, hashlib.sha256(blob).hexdigest(), overlaid)

@@ -4,6 +4,7 @@ the model side runs on. The standard library lives in maps/scenarios/<name>.yaml
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Literal
 
@@ -14,7 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from rt_worker.cycles import CycleError, DriveCycle, load_cycle
 from rt_worker.model import side
 from rt_worker.params import MAPS_DIR
-from rt_worker.safety import Limit
+from rt_worker.safety import Limit, check_output_hold
 
 SCENARIO_DIR = MAPS_DIR / "scenarios"
 SELECTOR = {"P": 0.0, "R": 1.0, "N": 2.0, "D": 3.0}
@@ -25,7 +26,17 @@ class ScenarioError(ValueError):
 
 
 class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    # NaN and Infinity are refused in every number (NaN passes every range check a validator writes)
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+def _finite_tree(v, where: str) -> None:
+    """An override's value (a number or nested lists of them) holds no NaN or Infinity."""
+    if isinstance(v, list):
+        for i, x in enumerate(v):
+            _finite_tree(x, f"{where}[{i}]")
+    elif isinstance(v, float) and not math.isfinite(v):
+        raise ValueError(f"{where}: {v} is not a finite number")
 
 
 Points = list[tuple[float, float]]
@@ -144,6 +155,13 @@ class Scenario(Strict):
     recording: Recording = Field(default_factory=Recording)
     limits: list[Limit] = Field(default_factory=list, description="added to maps/safety/limits.yaml")
 
+    @field_validator("overrides")
+    @classmethod
+    def _finite_overrides(cls, v: dict):
+        for key, x in v.items():
+            _finite_tree(x, f"overrides.{key}")
+        return v
+
     @model_validator(mode="after")
     def _program(self):
         if (self.cycle is None) == (self.profile is None):
@@ -152,6 +170,7 @@ class Scenario(Strict):
             raise ValueError("duration_s is required for a profile program")
         if self.output_hold is not None:
             _check_points(self.output_hold, "output_hold")
+            check_output_hold(self.output_hold, self.limits)  # range and slew against the limits
         return self
 
 

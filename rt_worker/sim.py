@@ -159,24 +159,31 @@ def accumulate(acc, row, dt):
 @njit(cache=True, inline="always")
 def model_half(mp, ms, prog, sp, st, tick, b):
     """First half of a tick: the model side reads the measurements and writes setpoints and ECU CAN
-    signals; a running safe stop overrides the setpoints."""
-    side.step(mp, ms, prog, tick * DT, b.meas, b.ecu_rx, b.setp, b.ecu_tx, DT)
-    safety.override(sp, st, b.setp, DT)
+    signals (in its stop mode while a safe stop runs); a non-finite value starts the fast stop; a running
+    safe stop overrides the setpoints; every setpoint is bounded before it leaves."""
+    side.step(mp, ms, prog, tick * DT, b.meas, b.ecu_rx, b.setp, b.ecu_tx, DT, safety.model_decel_mps2(sp, st))
+    safety.guard(st, side.finite(ms) and safety.all_finite(b.setp, -1) and safety.all_finite(b.ecu_tx, -1))
+    safety.override(sp, st, b.setp, b.meas, DT)
+    safety.bound(sp, st, b.setp, b.meas, DT)
+    safety.zero_nonfinite(b.ecu_tx)
 
 
 @njit(cache=True, inline="always")
 def finish_half(ms, sp, st, b, tick, row):
     """Last half of a tick, once the bench has answered (BENCH_CHANNELS of row filled): the model's trace
-    channels, the summary accumulators, the limit check."""
+    channels, the summary accumulators, the non-finite guard on what came back, the limit check, and
+    during a stop whether the measurements say it is at rest."""
     record_model(row, (tick + 1) * DT, ms, b)
     accumulate(b.acc, row, DT)
-    safety.check(sp, st, row)
+    safety.guard(st, safety.all_finite(b.meas, -1) and safety.all_finite(row, CH.schedule_speed_kmh))
+    safety.check(sp, st, row, tick)
+    safety.settle(sp, st, b.setp, b.meas)
 
 
 @njit(cache=True)
 def run_ticks(mp, ms, prog, bp, ps, sp, st, can_e, can_t, b, tick0, n, decim, trace, row0, row):
     """Advance up to n ticks from tick0; every `decim`-th tick goes into trace[row0 + k]. Stops early once a
-    safe stop has brought the bench to rest. Returns (ticks run, rows written)."""
+    safe stop has brought the bench to (measured) rest. Returns (ticks run, rows written)."""
     rows = 0
     for i in range(n):
         tick = tick0 + i
@@ -220,7 +227,7 @@ class Simulation:
         self.decim = max(1, int(round(1.0 / (rate * DT))))
         self.can_e, self.can_t = can_link.load_can_link(DBC, dt_s=DT)
         self.safety_config = safety.load_config(extra=sc.limits)
-        self.safety = safety.compile_limits(self.safety_config, DT)
+        self.safety = safety.compile_limits(self.safety_config, DT, self.params.model.vehicle.wheel_radius_m)
         self.safety_state = safety.make_state(len(self.safety_config.limits))
         self.ms = side.make_state()
         self.ps = plant.make_state()

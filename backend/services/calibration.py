@@ -1,18 +1,31 @@
 """Calibration jobs (torque cut): one at a time, in a thread of the backend that drives the batch runner
 (rt_worker/calibration: a local process pool, or a Dask cluster). Progress and result go to the catalog; the
 ECU table changes only on an explicit apply of a finished job, written atomically by the calibration code,
-so a failed or cancelled job never leaves a half-written table."""
+so a failed or cancelled job never leaves a half-written table.
+
+A result is data: apply writes the overlay DATA/params/<set>/torque_cut.json (rt_worker/paramset.py), never
+maps/params/ (source, root-owned in the container): the folder TIL_PARAMS_OVERLAY names, which backend/app.py
+sets to DATA/params for itself and its worker. Only when the table the job started from is still the one in
+force (its sha256 is recorded when the job starts): else the result is stale, 409."""
 
 from __future__ import annotations
 
+import hashlib
 import threading
 import time
 import uuid
 
 from backend.db import CalibrationRow, Database, now
 from backend.services.runs import Conflict, finite
+from rt_worker import paramset
 
 ACTIVE = ("queued", "running")
+TABLE = "torque_cut"  # the component a torque-cut calibration writes (torque_cut.py's TABLE_NAME, .json)
+
+
+def table_sha256(param_set: str) -> str:
+    """Of the torque-cut file the set reads now: its overlay if it has one, else maps/params/<set>/."""
+    return hashlib.sha256(paramset.component_files(param_set)[TABLE].read_bytes()).hexdigest()
 
 
 class CalibrationManager:
@@ -47,11 +60,13 @@ class CalibrationManager:
                 self._update(job_id, state="running", progress={"done": done, "total": total})
 
         self._update(job_id, state="running")
+        param_set = request.get("parameter_set", "reference")
         try:
-            result = calibrate(pedals=request.get("pedals"), shifts=request.get("shifts"),
-                               param_set=request.get("parameter_set", "reference"), workers=self.workers,
-                               cluster=self.cluster, progress=progress, cancel=cancel,
+            base_sha256 = table_sha256(param_set)  # before the cases read it: apply compares with this
+            result = calibrate(pedals=request.get("pedals"), shifts=request.get("shifts"), param_set=param_set,
+                               workers=self.workers, cluster=self.cluster, progress=progress, cancel=cancel,
                                search=REDUCED_SEARCH if request.get("search") == "reduced" else None)
+            result["base_table_sha256"] = base_sha256  # (calibrate's own is of maps/params/, read at its end)
             self._update(job_id, state="finished", result=finite(result), ended_at=now())
         except CalibrationCancelled:
             self._update(job_id, state="cancelled", ended_at=now(), error="cancelled")
@@ -68,15 +83,25 @@ class CalibrationManager:
             self._active[1].set()
 
     def apply(self, job_id: str, user: str) -> CalibrationRow:
+        """Write a finished job's table as the overlay of its set (see the module docstring)."""
         from rt_worker.calibration.torque_cut import apply
 
-        with self.db.sessions() as s:
+        with self._lock, self.db.sessions() as s:  # the lock: two applies cannot both pass the check
             row = s.get(CalibrationRow, job_id)
             if row is None:
                 raise LookupError(job_id)
             if row.state != "finished" or not row.result:
                 raise Conflict(f"calibration {job_id} is {row.state}: only a finished one can be applied")
-            apply(row.result, row.request.get("parameter_set", "reference"))
+            param_set = row.request.get("parameter_set", "reference")
+            was, now_sha = row.result.get("base_table_sha256"), table_sha256(param_set)
+            if was != now_sha:
+                raise Conflict(f"calibration {job_id} is stale: the torque-cut table of '{param_set}' changed since "
+                               f"it ran (sha256 {str(was)[:12]}… then, {now_sha[:12]}… now); run it again")
+            folder = paramset.overlay_folder(param_set)  # where the parameter loader reads overlays from
+            if folder is None:
+                raise RuntimeError(f"{paramset.OVERLAY_ENV} is not set: no overlay folder to apply to")
+            folder.mkdir(parents=True, exist_ok=True)
+            apply(row.result, out=folder / f"{TABLE}.json")
             row.applied_at, row.applied_by = now(), user
             s.commit()
             return row

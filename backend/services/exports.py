@@ -19,22 +19,39 @@ CSV (`export_csv`)
   k * (4000 / rate_hz) ticks from the first to the last sample of the selected topics; a cell holds the
   channel's exact sample at that tick if its topic has one, else it is empty. Floats are written with
   repr(), which round-trips float64 exactly (NaN as "nan"). Streamed in windows, never whole in memory.
+
+The backend's cache (`csv_request`, `ExportPool`)
+* A CSV request has one canonical form, which names its file: the rate as whole Hz dividing the tick rate,
+  the channels parsed, deduplicated and in the signal schema's order (so `b,a`, `a,b,a` and ` a , b` are
+  one file, with its columns in that order). The file is made once; later requests get it.
+* Exports run in a pool of EXPORT_WORKERS processes of their own, never in the backend's: a viewer's 48
+  concurrent exports queue there and cannot take the GIL from the E-stop. Concurrent requests for one file
+  share its one job; each job writes a unique temporary file in the run's folder (tempfile), renamed into
+  place when complete, so a failed or concurrent one never leaves or sees half a file.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import csv
+import hashlib
 import io
 import json
+import multiprocessing
+import os
+import tempfile
+import threading
 import xml.etree.ElementTree as ET
+from collections.abc import Callable
+from concurrent.futures.process import BrokenProcessPool
 from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
 from asammdf import MDF, Signal
 
-from backend.services import archive
+from backend.services import archive, catalog
 from rt_worker.signals import NAMES, by_name
 
 WINDOW_S = 10.0  # sim seconds per read window: ~5 MB of trace at the default rates
@@ -200,3 +217,99 @@ def _write_rows(w, pending, per_topic, n_cols, lo, hi, step) -> int:
             cells[pos, c] = window[topic][name][on].tolist()
     w.writerows(cells.tolist())
     return len(grid)
+
+
+# ------------------------------------------------------------------------------------------- the cache
+
+EXPORT_WORKERS = 2
+
+
+def csv_request(rate_hz: float, channels: str | None, where: str = "query") -> tuple[int, tuple[str, ...] | None]:
+    """The canonical (rate in Hz, channels or None for all) of a CSV request; BodyError (422) naming the
+    parameter (in `where`). Channels not in this archive are the export's to refuse (an older archive may have
+    others)."""
+    if not (0 < rate_hz <= archive.TICK_HZ and float(rate_hz).is_integer()) or archive.TICK_HZ % int(rate_hz):
+        raise catalog.error([where, "rate_hz"], f"{rate_hz:g} Hz does not divide the {archive.TICK_HZ} Hz tick "
+                                                "rate (e.g. 10, 20, 50, 100, 400, 1000 Hz)")
+    if channels is None:
+        return int(rate_hz), None
+    names = {c.strip() for c in channels.split(",")} - {""}
+    if not names:
+        raise catalog.error([where, "channels"], "no channel named (comma-separated signal names, or leave it "
+                                                 "out for all)")
+    order = {n: i for i, n in enumerate(NAMES)}
+    return int(rate_hz), tuple(sorted(names - {"time_s"}, key=lambda n: (order.get(n, len(order)), n)))
+
+
+def csv_file_name(rate_hz: int, channels: tuple[str, ...] | None) -> str:
+    tag = "all" if channels is None else hashlib.sha256(",".join(channels).encode()).hexdigest()[:16]
+    return f"run-{rate_hz}hz-{tag}.csv"
+
+
+def _make(path: str, write: Callable, args: tuple) -> None:
+    """In a pool process: write(mcap..., tmp) to a unique temporary file beside `path`, then rename it."""
+    folder, name = os.path.split(path)
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=f"-{name}")  # the suffix stays: asammdf
+    os.close(fd)                                                                # would add its own
+    try:
+        write(*args, tmp)
+        os.replace(tmp, path)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+
+
+def _write_csv(mcap, rate_hz, channels, out) -> None:
+    export_csv(mcap, out, rate_hz=rate_hz, channels=None if channels is None else list(channels))
+
+
+def _write_mf4(mcap, out) -> None:
+    export_mf4(mcap, out)
+
+
+class ExportPool:
+    """Makes export files once, in worker processes (see the module docstring); thread-safe."""
+
+    def __init__(self, workers: int = EXPORT_WORKERS):
+        self.workers = workers
+        self._lock = threading.RLock()  # a job done at once runs its callback (_forget) in _ensure, under it
+        self._executor: concurrent.futures.ProcessPoolExecutor | None = None
+        self._jobs: dict[Path, concurrent.futures.Future] = {}
+
+    def csv(self, mcap: Path, path: Path, rate_hz: int, channels: tuple[str, ...] | None):
+        return self._ensure(path, _write_csv, (str(mcap), rate_hz, channels))
+
+    def mf4(self, mcap: Path, path: Path):
+        return self._ensure(path, _write_mf4, (str(mcap),))
+
+    def _ensure(self, path: Path, write: Callable, args: tuple) -> concurrent.futures.Future:
+        """A future that is done when `path` exists (its exception: the export's, e.g. ValueError)."""
+        with self._lock:
+            job = self._jobs.get(path)
+            if job is None:
+                if path.exists():
+                    job = concurrent.futures.Future()
+                    job.set_result(None)
+                    return job
+                job = self._submit(str(path), write, args)
+                self._jobs[path] = job
+                job.add_done_callback(lambda _: self._forget(path))
+            return job
+
+    def _submit(self, *call) -> concurrent.futures.Future:
+        if self._executor is None:
+            # spawn, not fork: a fork of the backend would copy its threads' locks (zmq, logging) mid-use
+            self._executor = concurrent.futures.ProcessPoolExecutor(
+                self.workers, mp_context=multiprocessing.get_context("spawn"))
+        try:
+            return self._executor.submit(_make, *call)
+        except BrokenProcessPool:  # a worker died (killed, out of memory): a fresh pool for the next ones
+            self._executor = None
+            return self._submit(*call)
+
+    def _forget(self, path: Path) -> None:
+        with self._lock:
+            self._jobs.pop(path, None)
+
+
+POOL = ExportPool()  # one per process: the processes start on the first export and end with this one

@@ -80,11 +80,19 @@ not more frequent, up to `max_frame_buckets` (4096) buckets; beyond that the old
 
 A stalled client: its frames wait in a queue of max_queue (4) frames; a new frame past that drops the
 oldest, counted in the header. The frame gap the client sees in seq is exactly those drops.
+
+Close codes (the server closes the WebSocket with these; 4000-4999 are the application's own):
+
+    4401  no valid token when connecting (backend/api/routes/live.py), or the session's token was revoked
+          (DELETE /api/tokens/{id}: the session is closed at once, reason "token revoked")
+    1008  policy violation: the client sent requests and did not read the replies (more than MAX_REPLIES = 64
+          waiting); its replies are bounded, so one such client cannot grow the server's memory
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import itertools
 import json
 import math
@@ -112,6 +120,9 @@ assert FRAME_HEADER.size == 40
 POINTS_PER_S_RANGE = (1.0, float(TICK_HZ))
 MAX_FRAME_HZ_RANGE = (0.1, 240.0)
 MAX_MESSAGES = 64
+MAX_REPLIES = 64  # replies (subscribed, error) waiting for one client; past that it is closed (1008)
+CLOSE_UNAUTHORIZED = 4401
+CLOSE_NOT_READING = 1008
 COALESCED_TYPES = frozenset({"run", "state", "timing"})
 _U32 = 0xFFFFFFFF
 
@@ -391,6 +402,7 @@ class LiveHub:
         self._ids = itertools.count(1)
         self._latest: dict[str, str] = {}  # coalesced type -> latest text, replayed to new subscriptions
         self.sessions = 0
+        self._by_token: dict[int, set[asyncio.Event]] = {}  # token id -> its sessions' "revoked" events
         self._closed_totals = dict.fromkeys(("frames_sent", "frames_dropped", "buckets_dropped",
                                              "messages_sent", "messages_dropped"), 0)
         self.blocks_published = self.handoffs = 0
@@ -460,6 +472,17 @@ class LiveHub:
             self._latest[kind] = text
         for s in list(self._subs):
             s._on_message(text, kind)
+
+    def revoke_token(self, token_id: int) -> None:
+        """Close every live session of a revoked token (4401). Any thread: the revoking route runs in one."""
+        try:
+            self.loop.call_soon_threadsafe(self._revoke, token_id)
+        except RuntimeError:  # loop closed (shutdown): no session left to close
+            pass
+
+    def _revoke(self, token_id: int) -> None:
+        for ev in self._by_token.pop(token_id, ()):
+            ev.set()
 
     # ---- loop
 
@@ -544,20 +567,32 @@ def _validate(channels: Any, points_per_s: Any, max_frame_hz: Any) -> tuple[tupl
 _SUBSCRIBE_KEYS = {"type", "channels", "points_per_s", "max_frame_hz"}
 
 
-async def live_session(websocket, hub: LiveHub, first_message: dict | None = None) -> None:
-    """The whole live protocol on an accepted starlette WebSocket, until the client goes away.
+class _NotReading(Exception):
+    """More than MAX_REPLIES replies wait for a client that keeps sending."""
+
+
+async def live_session(websocket, hub: LiveHub, first_message: dict | None = None,
+                       token_id: int | None = None) -> None:
+    """The whole live protocol on an accepted starlette WebSocket, until the client goes away or is closed
+    (see the close codes in the module docstring).
 
     first_message: a message the caller has already read (e.g. a subscribe sent with the authentication),
-    handled as if it had been received here. Receiving and sending run as two tasks, so a client that sends
-    nothing still gets its frames; every send goes through the sender task (one writer per socket), replies
-    before broadcasts before frames.
+    handled as if it had been received here. token_id: the token the caller authenticated, so that its
+    revocation closes the session. Receiving and sending run as two tasks, so a client that sends nothing
+    still gets its frames; every send goes through the sender task (one writer per socket), replies before
+    broadcasts before frames.
     """
     wake = asyncio.Event()
+    revoked = asyncio.Event()
     replies: deque[str] = deque()
     sub: Subscription | None = None
     hub.sessions += 1
+    if token_id is not None:
+        hub._by_token.setdefault(token_id, set()).add(revoked)
 
     def reply(obj: dict) -> None:
+        if len(replies) >= MAX_REPLIES:
+            raise _NotReading
         replies.append(json.dumps(obj))
         wake.set()
 
@@ -584,22 +619,33 @@ async def live_session(websocket, hub: LiveHub, first_message: dict | None = Non
                "channels": [{"name": c, "unit": _SIG[c].unit, "topic": _SIG[c].topic} for c in sub.channels],
                "bucket_ticks": sub.bucket_ticks, "points_per_s": sub.points_per_s, "max_frame_hz": sub.max_frame_hz})
 
-    async def receiver() -> None:
-        while True:
-            m = await websocket.receive()
-            if m["type"] == "websocket.disconnect":
-                return
-            text = m.get("text")
-            if text is None:
-                reply({"type": "error", "error": "message: binary messages are not understood, send JSON text",
-                       "reply_to": None})
-                continue
-            try:
-                msg = json.loads(text)
-            except ValueError as e:
-                reply({"type": "error", "error": f"message: not JSON ({e})", "reply_to": None})
-                continue
-            handle(msg)
+    async def receiver() -> tuple[int, str] | None:
+        """None when the client went away; (code, reason) to close it with."""
+        try:
+            if first_message is not None:
+                handle(first_message)
+            while True:
+                m = await websocket.receive()
+                if m["type"] == "websocket.disconnect":
+                    return None
+                received(m)
+        except _NotReading:
+            return CLOSE_NOT_READING, f"more than {MAX_REPLIES} replies unread: read what you asked for"
+
+    async def on_revoke() -> tuple[int, str]:
+        await revoked.wait()
+        return CLOSE_UNAUTHORIZED, "token revoked"
+
+    def received(m: dict) -> None:
+        text = m.get("text")
+        if text is None:
+            return reply({"type": "error", "error": "message: binary messages are not understood, send JSON text",
+                          "reply_to": None})
+        try:
+            msg = json.loads(text)
+        except ValueError as e:
+            return reply({"type": "error", "error": f"message: not JSON ({e})", "reply_to": None})
+        handle(msg)
 
     async def sender() -> None:
         while True:
@@ -617,9 +663,8 @@ async def live_session(websocket, hub: LiveHub, first_message: dict | None = Non
                 await websocket.send_text(item)
 
     try:
-        if first_message is not None:
-            handle(first_message)
-        tasks = [asyncio.ensure_future(receiver()), asyncio.ensure_future(sender())]
+        tasks = [asyncio.ensure_future(receiver()), asyncio.ensure_future(sender()),
+                 asyncio.ensure_future(on_revoke())]
         try:
             done, _ = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
         finally:
@@ -630,8 +675,16 @@ async def live_session(websocket, hub: LiveHub, first_message: dict | None = Non
             exc = t.exception()
             if exc is not None and not _is_disconnect(exc):
                 raise exc
+            if exc is None and t.result() is not None:  # the sender is cancelled: the close is the last write
+                code, reason = t.result()
+                with contextlib.suppress(Exception):  # the client may be gone meanwhile
+                    await websocket.close(code=code, reason=reason)
     finally:
         hub.sessions -= 1
+        if token_id is not None and (watching := hub._by_token.get(token_id)) is not None:
+            watching.discard(revoked)
+            if not watching:
+                del hub._by_token[token_id]
         if sub is not None:
             hub.unsubscribe(sub)
 

@@ -4,12 +4,20 @@ says it ended, or when the worker is lost.
 
 Every message from the worker carries the run id the backend gave at load time; anything else (a late block
 of a run that was already closed, a block of another backend's run) is not filed under the current run.
+
+Faults of our own never leave a run unaccounted for (issue 12): an exception while filing one message is
+caught, the run's archive is marked failed, the run is stopped safely and ends `aborted` with the reason,
+and health says `degraded`; the same when the disk runs low during a run (checked before one starts, too).
+A stop or e-stop before the start cancels it; an e-stop latches (services/estop.py). At start-up, runs a
+crashed backend left active are filed aborted ("backend restarted").
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
+import shutil
 import threading
 import time
 import uuid
@@ -18,12 +26,18 @@ from importlib import metadata as importlib_metadata
 from pathlib import Path
 
 import numpy as np
+from sqlalchemy import select
 
 from backend.db import Database, OperatorAction, RunRow, now
+from backend.services import catalog
 from backend.services.archive import ArchiveWriter
+from backend.services.estop import EstopLatch
 from backend.services.rerun_sink import RerunSink
 from backend.services.worker_link import WorkerLink, WorkerUnavailable
 from rt_worker.signals import N_CHANNELS
+from rt_worker.worker.ipc import MAX_MESSAGE_BYTES
+
+DISK_CHECK_BLOCKS = 40  # during a run, free disk is looked at once per 40 blocks (1 s of simulated time)
 
 ACTIVE = ("loading", "ready", "running", "stopping")
 ENDED = ("finished", "aborted", "faulted", "failed")
@@ -42,6 +56,10 @@ def finite(x):
 
 class Conflict(RuntimeError):
     """The request is valid but cannot be done in the current state (HTTP 409)."""
+
+
+class InsufficientStorage(RuntimeError):
+    """Not enough free disk for a run's archive (HTTP 507)."""
 
 
 def software_version() -> str:
@@ -65,28 +83,51 @@ class ActiveRun:
     last_timing: dict | None = None
     scenario: str = ""
     clock: str = ""
+    cancel: str | None = None         # a stop or e-stop came before the start: why the run must not start
+    archive_error: str | None = None  # filing failed: the run is stopped and ends aborted with this
 
 
 class RunManager:
     def __init__(self, db: Database, runs_dir: Path, hub, link_factory, load_timeout_s: float,
-                 archive_rates_hz: dict | None = None, rerun_url: str | None = None):
+                 archive_rates_hz: dict | None = None, rerun_url: str | None = None, min_free_bytes: int = 0):
         self.db, self.runs_dir, self.hub = db, runs_dir, hub
         self.load_timeout_s = load_timeout_s
         self.archive_rates_hz = archive_rates_hz or None
         self.rerun_url = rerun_url
+        self.min_free_bytes = min_free_bytes
         self._lock = threading.RLock()
         self.active: ActiveRun | None = None
+        self.latch = EstopLatch(db)
+        self.faults: list[dict] = []  # our own faults since the last run that was filed whole (health: degraded)
+        self._abort_left_active()
         self.link: WorkerLink = link_factory(self.on_trace, self.on_lost)
         self.stats = {"foreign_messages": 0, "trace_errors": 0}
+
+    def _abort_left_active(self) -> None:
+        with self.db.sessions() as s:
+            for row in s.scalars(select(RunRow).where(RunRow.state.in_(ACTIVE))):
+                row.state, row.reason, row.ended_at = "aborted", f"backend restarted (the run was {row.state})", now()
+            s.commit()
 
     # -- requests from the API ------------------------------------------------------------------------
 
     def create(self, name: str, body: dict, clock: str, duration_s: float | None, param_sha: str, user: str) -> RunRow:
+        size = len(json.dumps(body))
+        if size > MAX_MESSAGE_BYTES - 4096:
+            raise catalog.error(["body", "scenario"], f"the scenario is {size / 1e6:.1f} MB, over the worker's "
+                                                      f"{MAX_MESSAGE_BYTES / 1e6:.1f} MB (a shorter or coarser cycle)")
         with self._lock:
+            if self.latch.latched:
+                raise Conflict(self.latch.conflict_text())
             if self.active is not None:
                 raise Conflict(f"run {self.active.id} is {self.active.state}: one run at a time (stop it first)")
             if not self.link.connected:
                 raise WorkerUnavailable(self.link.lost_reason or "the worker is not connected")
+            self.runs_dir.mkdir(parents=True, exist_ok=True)
+            free = shutil.disk_usage(self.runs_dir).free
+            if free < self.min_free_bytes:
+                raise InsufficientStorage(f"{free / 1e6:.0f} MB free in {self.runs_dir}, a run needs "
+                                          f"{self.min_free_bytes / 1e6:.0f} MB")
             run_id = time.strftime("%Y%m%d-%H%M%S-") + uuid.uuid4().hex[:6]
             run_dir = self.runs_dir / run_id
             run_dir.mkdir(parents=True)
@@ -108,9 +149,15 @@ class RunManager:
                                    duration_s=row.duration_s, run_id=row.id)
             if not reply["ok"]:
                 return self._fail(row.id, f"worker refused the scenario: {reply['error']}")
+            if self._cancelled(row.id):
+                return
             self._open_archive(row, reply["trace_seq"])
+            if self._cancelled(row.id):
+                return
             reply = self.link.call("start", timeout_s=5.0)
             if not reply["ok"]:
+                if self._cancelled(row.id):
+                    return
                 return self._fail(row.id, f"worker refused to start: {reply['error']}")
             self._update(row.id, started_at=now())
         except WorkerUnavailable as e:
@@ -141,32 +188,80 @@ class RunManager:
                 rerun.write_event(ev)
             run.pending.clear()
 
-    def stop(self, run_id: str, user: str, estop: bool = False) -> dict:
+    def _cancelled(self, run_id: str) -> bool:
+        """After each step of the start: a stop or e-stop that came meanwhile ends the run unstarted."""
+        with self._lock:
+            run = self.active
+            if run is None or run.id != run_id:
+                return True  # lost meanwhile: already closed
+            why = run.cancel
+        if why is None:
+            return False
+        with contextlib.suppress(WorkerUnavailable):  # the worker unloads (its stop/e-stop may have done it)
+            self.link.priority_call("stop", reason=why)
+        with self._lock:
+            if self.active is run:
+                self._close(run, None, why, state="aborted")
+        return True
+
+    def stop(self, run_id: str, user: str) -> dict:
+        """A controlled stop; before the start (loading, ready) it cancels the start."""
+        why = f"stop by {user}"
         with self._lock:
             run = self.active
             if run is None or run.id != run_id:
                 raise Conflict(f"run {run_id} is not in progress")
-        return self._stop_call(run_id, user, estop)
+            if run.state in ("loading", "ready"):
+                run.cancel = run.cancel or f"{why} before the start"
+        try:
+            reply = self.link.priority_call("stop", reason=why, user=user)
+            ok, detail = reply["ok"], reply.get("error") or ("start cancelled" if reply.get("cancelled") else "")
+        except WorkerUnavailable as e:
+            if run.cancel is None:
+                raise
+            ok, detail = True, f"the run will not start (the worker is busy: {e})"
+        self._action(run_id, user, "stop", {"ok": ok, "detail": detail})
+        if ok:
+            self._update(run_id, stopped_by=user)
+        elif run.cancel is None and "no run in progress" not in detail:
+            raise Conflict(detail)
+        return {"run": run_id, "effective": bool(ok or run.cancel), "state": None if not ok else reply.get("state"),
+                "detail": detail, "latched": self.latch.latched}
 
     def estop(self, user: str) -> dict:
-        """E-stop whatever runs; a press with nothing running is answered, not refused."""
+        """E-stop: latched first (nothing starts from now on), then always sent to the worker, whatever this
+        process believes runs (it may be wrong); a run still loading is cancelled."""
+        why = f"e-stop by {user}"
+        self.latch.latch(user, why)
         with self._lock:
             run = self.active
-        if run is None:
-            self._action(None, user, "estop", {"effective": False})
-            return {"run": None, "effective": False, "detail": "no run in progress"}
-        return self._stop_call(run.id, user, True)
-
-    def _stop_call(self, run_id: str, user: str, estop: bool) -> dict:
-        action = "estop" if estop else "stop"
-        reply = self.link.call(action, timeout_s=2.0, reason=f"{action} by {user}", user=user)
-        self._action(run_id, user, action, {"ok": reply["ok"], "error": reply.get("error")})
-        if reply["ok"]:
+            if run is not None:
+                run.cancel = run.cancel or why
+        state = None
+        try:
+            reply = self.link.priority_call("estop", timeout_s=1.0, reason=why, user=user)
+            effective, state = bool(reply["ok"]), reply.get("state")
+            detail = reply.get("effect") or reply.get("error", "")
+        except WorkerUnavailable as e:
+            # zmq still holds the message for the worker: it acts on it as soon as it reads its socket
+            effective, detail = False, f"not acknowledged: {e}; latched, no run will start"
+        run_id = run.id if run is not None else None
+        self._action(run_id, user, "estop", {"reason": why, "effective": effective, "detail": detail})
+        if run_id is not None:
             self._update(run_id, stopped_by=user)
-        elif "no run in progress" not in reply.get("error", ""):
-            raise Conflict(reply["error"])
-        return {"run": run_id, "effective": bool(reply["ok"]), "state": reply.get("state"),
-                "detail": reply.get("error") or ("start cancelled" if reply.get("cancelled") else "")}
+        self.hub.publish_message({"type": "estop", **self.latch.view()})
+        return {"run": run_id, "effective": effective, "state": state, "detail": detail, "latched": True}
+
+    def reset_estop(self, user: str) -> dict:
+        with self._lock:
+            if self.active is not None:
+                raise Conflict(f"run {self.active.id} is {self.active.state}: reset once the bench is at rest")
+        if not self.latch.latched:
+            raise Conflict("the e-stop is not latched")
+        self.link.priority_call("reset", user=user)  # WorkerUnavailable: 503, the latch stays
+        was = self.latch.reset(user)
+        self.hub.publish_message({"type": "estop", **self.latch.view()})
+        return {"was": was, **self.latch.view()}
 
     def set_value(self, run_id: str, name: str, value: float, user: str) -> dict:
         with self._lock:
@@ -190,6 +285,32 @@ class RunManager:
     # -- from the worker (receiver thread) --------------------------------------------------------------
 
     def on_trace(self, kind: str, header: dict, data) -> None:
+        """One message from the worker; an exception while filing it is the run's archive failing."""
+        try:
+            self._file(kind, header, data)
+        except Exception as e:  # noqa: BLE001 - the receiver thread must outlive any one message
+            self._filing_failed(f"{type(e).__name__}: {e}")
+
+    def _filing_failed(self, why: str) -> None:
+        with self._lock:
+            run = self.active
+            self.faults.append({"run": run.id if run else None, "fault": f"archive failed: {why}",
+                                "at": now().isoformat()})
+            del self.faults[:-20]
+            if run is None or run.archive_error is not None:
+                return
+            run.archive_error = why
+            for sink in (run.archive, run.rerun):
+                if sink is not None:
+                    with contextlib.suppress(Exception):
+                        sink.close() if sink is run.rerun else sink.close(None, "aborted")
+            run.archive = run.rerun = None
+            run.pending.clear()
+        self.hub.publish_message({"type": "event", "event": {"type": "error", "error": f"archive failed: {why}"}})
+        with contextlib.suppress(WorkerUnavailable):
+            self.link.priority_call("stop", reason=f"archive failed: {why}")
+
+    def _file(self, kind: str, header: dict, data) -> None:
         with self._lock:
             run = self.active
             if run is None or header.get("run") != run.id:
@@ -204,6 +325,10 @@ class RunManager:
                     run.archive.write_block(header["seq"], rows)
                     run.rerun.write_block(rows)
                 run.blocks += 1
+                if run.blocks % DISK_CHECK_BLOCKS == 0 and run.archive_error is None:
+                    free = shutil.disk_usage(run.dir).free
+                    if free < self.min_free_bytes:
+                        raise OSError(f"disk nearly full: {free / 1e6:.0f} MB free in {run.dir}")
                 if len(rows):
                     run.sim_time_s = float(rows[-1, 0])
                 self.hub.publish_block(rows, header.get("wall_time", time.time()))
@@ -217,7 +342,7 @@ class RunManager:
         if run.archive is not None:
             run.archive.write_event(ev)
             run.rerun.write_event(ev)
-        elif ev.get("type") != "summary":
+        elif ev.get("type") != "summary" and run.archive_error is None:
             run.pending.append(ev)
         kind = ev.get("type")
         if kind == "state":
@@ -273,11 +398,22 @@ class RunManager:
                 if ev is not None:
                     run.rerun.write_event(ev)
                 run.rerun.close()
+        except Exception as e:  # noqa: BLE001 - the run is filed in any case, with what went wrong
+            run.archive_error = run.archive_error or f"closing the archive: {type(e).__name__}: {e}"
+            self.faults.append({"run": run.id, "fault": f"archive failed: {run.archive_error}",
+                                "at": now().isoformat()})
         finally:
+            if run.archive_error is not None:  # the archive is incomplete: never filed as a clean run
+                state, lost_reason = "aborted", f"archive failed: {run.archive_error}"
+                summary = {**(summary or {}), "archive_error": run.archive_error}
+            elif summary is not None:
+                self.faults.clear()  # a run filed whole: our earlier faults are history (they stay in the log)
             self.hub.flush()  # the last, partly filled bucket of the live view
             self.active = None
             if summary is not None:  # the alarm events with their values and times, for the archive view
                 summary = {**summary, "alarms": run.alarms}
+            if summary is not None and lost_reason is not None:
+                summary = {**summary, "state": state}
             fields = {"state": state, "ended_at": now(), "summary": finite(summary)}
             if lost_reason is not None:
                 fields["reason"] = lost_reason

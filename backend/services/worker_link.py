@@ -5,13 +5,20 @@ Threads, each with one job, so that no request handler ever touches a socket by 
   the order the worker sent them;
 - the keeper sends the heartbeat the worker's watchdog waits for, and finds out when the worker is gone:
   the spawned process exited (it knows at once, with the exit code), or a remote one stopped answering.
-Commands (load, start, stop, estop, set, status) go through `call`, serialised by a lock (a zmq socket must
-not be used by two threads at once).
+Commands (load, start, stop, set, status) go through `call`, serialised by a lock (a zmq socket must not be
+used by two threads at once). The e-stop (and a stop) has a socket and a lock of its own (`priority_call`):
+a load that compiles for a minute holds the command lock, and an e-stop must never wait behind it.
+
+Every socket is a CURVE client with the backend's key (rt_worker/worker/link_keys.py); the spawned worker
+gets the key folder, this process's pid (it dies with us) and a lock file (one worker per data folder: an
+old worker still holding it is stopped before a new one is spawned).
 """
 
 from __future__ import annotations
 
 import contextlib
+import fcntl
+import os
 import signal
 import socket
 import subprocess
@@ -21,7 +28,10 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from rt_worker.worker import link_keys
 from rt_worker.worker.ipc import WorkerClient
+
+OLD_WORKER_STOP_S = 35.0  # an old worker asked to go gets this long for its safe stop (its teardown limit is 30 s)
 
 
 class WorkerUnavailable(RuntimeError):
@@ -45,16 +55,21 @@ def _exit_reason(code: int) -> str:
 
 class WorkerLink:
     def __init__(self, *, command_address: str | None, trace_address: str | None, watchdog_s: float,
-                 heartbeat_s: float, lost_after_s: float, log_path: Path,
+                 heartbeat_s: float, lost_after_s: float, log_path: Path, keys_dir: Path,
                  on_trace: Callable[[str, dict, object], None], on_lost: Callable[[str], None]):
         self.spawn = command_address is None
+        # made on first start; a remote worker gets a copy of the folder (or shares it, as in docker-compose)
+        self.keys = link_keys.ensure(keys_dir)
+        self.lock_path = log_path.parent / "worker.lock"
         self.command_address, self.trace_address = command_address, trace_address
         self.watchdog_s, self.heartbeat_s, self.lost_after_s = watchdog_s, heartbeat_s, lost_after_s
         self.log_path = log_path
         self.on_trace, self.on_lost = on_trace, on_lost
         self.proc: subprocess.Popen | None = None
         self.client: WorkerClient | None = None
+        self.priority: WorkerClient | None = None
         self._lock = threading.Lock()
+        self._priority_lock = threading.Lock()
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self.connected = False
@@ -73,22 +88,59 @@ class WorkerLink:
 
     def _connect(self) -> None:
         if self.spawn:
+            self._end_old_worker()
             cmd_port, trace_port = _free_port(), _free_port()
             self.command_address = f"tcp://127.0.0.1:{cmd_port}"
             self.trace_address = f"tcp://127.0.0.1:{trace_port}"
             log = open(self.log_path, "ab")  # noqa: SIM115 - the child owns it from here
             self.proc = subprocess.Popen(
                 [sys.executable, "-m", "rt_worker.cli", "worker", "--serve", "--command-address",
-                 self.command_address, "--trace-address", self.trace_address, "--watchdog", str(self.watchdog_s)],
+                 self.command_address, "--trace-address", self.trace_address, "--watchdog", str(self.watchdog_s),
+                 "--keys", str(self.keys.folder), "--lock-file", str(self.lock_path),
+                 "--parent-pid", str(os.getpid())],
                 stdout=log, stderr=log, stdin=subprocess.DEVNULL)
             log.close()
-        with self._lock:
-            if self.client is not None:
-                self.client.close()
-            self.client = WorkerClient(self.command_address, self.trace_address, timeout_s=2.0)
+        with self._lock, self._priority_lock:
+            for c in (self.client, self.priority):
+                if c is not None:
+                    c.close()
+            self.client = WorkerClient(self.command_address, self.trace_address, timeout_s=2.0, keys=self.keys)
+            self.priority = WorkerClient(self.command_address, None, timeout_s=2.0, keys=self.keys)
         self.lost_reason = None
         self.last_answer = time.monotonic()
         self.connected = self._wait_answer(30.0 if self.spawn else 2.0)  # a remote one may come later
+
+    def _end_old_worker(self) -> None:
+        """No new worker while an old one lives (ours that stopped answering, or one a crashed backend left):
+        SIGTERM (it stops safely, then exits), SIGKILL after OLD_WORKER_STOP_S; its lock file tells its pid."""
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(OLD_WORKER_STOP_S)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        if not self.lock_path.exists():
+            return
+        deadline = time.monotonic() + OLD_WORKER_STOP_S
+        signalled = False
+        while True:
+            with open(self.lock_path, "rb") as f:
+                try:
+                    fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    return  # nobody holds it (closing the file releases it for the new worker)
+                except BlockingIOError:
+                    text = f.read(32).decode(errors="replace").strip()
+            pid = int(text) if text.isdigit() else None
+            if pid is None:
+                raise WorkerUnavailable(f"{self.lock_path} is held by an unknown process")
+            with contextlib.suppress(ProcessLookupError):
+                if not signalled:
+                    os.kill(pid, signal.SIGTERM)
+                    signalled = True
+                elif time.monotonic() > deadline:
+                    os.kill(pid, signal.SIGKILL)
+            time.sleep(0.1)
 
     def _wait_answer(self, within_s: float) -> bool:
         deadline = time.monotonic() + within_s
@@ -115,10 +167,11 @@ class WorkerLink:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait()
-        with self._lock:
-            if self.client is not None:
-                self.client.close()
-                self.client = None
+        with self._lock, self._priority_lock:
+            for c in (self.client, self.priority):
+                if c is not None:
+                    c.close()
+            self.client = self.priority = None
 
     @property
     def pid(self) -> int | None:
@@ -134,6 +187,19 @@ class WorkerLink:
             self.client.timeout_s = timeout_s
             try:
                 reply = self.client.call(cmd, **args)
+            except TimeoutError:
+                raise WorkerUnavailable(f"the worker did not answer '{cmd}' within {timeout_s} s") from None
+        self.last_answer = time.monotonic()
+        return reply
+
+    def priority_call(self, cmd: str, timeout_s: float = 1.0, **args) -> dict:
+        """e-stop and stop: their own socket and lock, never behind a load or a status."""
+        with self._priority_lock:
+            if self.priority is None:
+                raise WorkerUnavailable("no worker connected")
+            self.priority.timeout_s = timeout_s
+            try:
+                reply = self.priority.call(cmd, **args)
             except TimeoutError:
                 raise WorkerUnavailable(f"the worker did not answer '{cmd}' within {timeout_s} s") from None
         self.last_answer = time.monotonic()

@@ -28,7 +28,8 @@ def cmd_torque_cut(args) -> int:
                               cluster=args.cluster, progress=batch.stderr_progress, search=search)
         if args.report:
             report.write_report(result, args.report)
-        written = None if args.dry_run else tc.apply(result, args.params, args.out)
+        # a result is data: written only where --out says (maps/params/<set>/ is source, often read-only)
+        written = tc.apply(result, out=args.out) if args.out and not args.dry_run else None
     except tc.CalibrationError as e:
         _err(f"{e} (the table was not written)")
         return EXIT_FAILED
@@ -45,7 +46,8 @@ def cmd_torque_cut(args) -> int:
         print(json.dumps(out, indent=2, allow_nan=False))
         return 0
     print("\n".join(report.summary_lines(result)))
-    print(f"  table: {written or '(dry run, not written)'}")
+    print(f"  table: {written}" if written else
+          f"  table: not written (give --out PATH; --out maps/params/{args.params}/torque_cut.json replaces the set's)")
     if args.report:
         print(f"  report: {args.report}")
     return 0
@@ -63,7 +65,7 @@ def add_parser(sub) -> None:
     p = sub.add_parser("calibrate", help="calibration jobs over batches of simulations (ECU torque cut)")
     cal = p.add_subparsers(dest="calibrate_command", required=True)
     s = cal.add_parser("torque-cut", help="calibrate the ECU's upshift torque cut (depth, start, ramp-out per "
-                                          "shift and pedal) and write maps/params/<set>/torque_cut.json")
+                                          "shift and pedal); the table is written only with --out")
     s.add_argument("--pedals", type=float, nargs="+", metavar="P",
                    help="pedal grid 0..1 (default: the table's pedal breakpoints)")
     s.add_argument("--shifts", nargs="+", metavar="G-H", help="upshifts 1-2 .. 5-6 (default: all five)")
@@ -72,8 +74,12 @@ def add_parser(sub) -> None:
     eng.add_argument("--cluster", metavar="ADDRESS", help="run on a Dask scheduler, e.g. tcp://HOST:8786")
     s.add_argument("--params", default="reference", metavar="SET",
                    help="parameter set (name under maps/params or a folder; default: %(default)s)")
-    s.add_argument("--out", metavar="PATH", help="write the table here instead of the set's torque_cut.json")
-    s.add_argument("--dry-run", action="store_true", help="calibrate and report, write no table")
+    s.add_argument("--out", metavar="PATH", help="write the table here (atomically). Without it nothing is "
+                                                 "written: the result is printed and the table not applied. "
+                                                 "--out maps/params/SET/torque_cut.json replaces the set's table "
+                                                 "in the source tree; a backend applies results as overlays in "
+                                                 "its data folder (POST /api/calibrations/{id}/apply)")
+    s.add_argument("--dry-run", action="store_true", help="calibrate and report, write no table, not even to --out")
     s.add_argument("--report", metavar="FILE.png", help="draw the report figure")
     s.add_argument("--search", choices=("full", "reduced"), default="full",
                    help="search size: full (default) or reduced (a quick check)")

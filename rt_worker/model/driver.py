@@ -25,7 +25,12 @@ SPEC = ParamSpec("driver", [
 ], __name__)
 
 S_INTEGRAL = 0
-N_STATE = 1
+S_STOP_VREF = 1     # a safe stop's speed ramp [m/s]
+N_STATE = 2
+
+# A safe stop brakes at most at this share of the road's peak friction: the braked wheels then stay well
+# inside the tire's peak (no lock, no saturation) on any surface; on dry roads the stop's own bound is lower.
+STOP_MU_SHARE = 0.5
 
 
 @njit(cache=True, inline="always")
@@ -76,3 +81,24 @@ def control(p, ep, vp, bp_brake, x, t_s, v, grade, w_engine, cyc_t, cyc_v, dt):
         x[S_INTEGRAL] = min(max(x[S_INTEGRAL] + p.ki_n_per_m * err * dt, -p.integral_max_n),
                             p.integral_max_n)
     return pedal, brake
+
+
+@njit(cache=True, inline="always")
+def stop_brake(p, vp, bp_brake, x, v, grade, drive_n, mu_road, decel_mps2, dt):
+    """Brake demand 0..1 during a safe stop, pedal 0: the car follows a ramp to rest at decel_mps2 (or
+    STOP_MU_SHARE of the road's friction, if lower), the output dynos follow the car. Feed-forward of the
+    forces on the car (the half-shafts' drive_n included) plus P on the ramp's speed error; held at rest."""
+    a = min(decel_mps2, STOP_MU_SHARE * mu_road * vehicle.G)
+    vr = x[S_STOP_VREF]
+    vr = vr - a * dt if vr > a * dt else (vr + a * dt if vr < -a * dt else 0.0)
+    x[S_STOP_VREF] = vr
+    r = vp.wheel_radius_m
+    m_eff = vp.mass_kg + (2.0 * vp.front_wheel_inertia_kg_m2 + vp.rear_axle_inertia_kg_m2) / (r * r)
+    theta_load = vp.mass_kg * vehicle.G * grade / (1.0 + grade * grade) ** 0.5
+    sgn = 1.0 if v >= 0.0 else -1.0
+    f = m_eff * a + sgn * (drive_n - vehicle.road_load(vp, v) - theta_load) + p.kp_n_per_mps * (abs(v) - abs(vr))
+    brake_full = (2.0 * bp_brake.front_torque_max_nm + bp_brake.rear_torque_max_nm) / r
+    brake = min(max(f / brake_full, 0.0), 1.0)
+    if vr == 0.0 and abs(v) < p.stop_speed_mps:
+        brake = max(brake, p.hold_brake)
+    return brake

@@ -97,7 +97,8 @@ M_SHAFT_MEAN = 6
 M_MU_L_SET = 7      # live overrides of the schedules (the operator's `set` during a run); NaN = follow it
 M_MU_R_SET = 8
 M_GRADE_SET = 9     # [%]
-N_MISC = 10
+M_STOPPING = 10     # 1 once the model side is in its stop mode (step's stop_mps2 > 0)
+N_MISC = 11
 
 O_PEDAL, O_BRAKE, O_SELECTOR, O_MU_L, O_MU_R, O_GRADE, O_TMEAN, O_CUT, O_TSET, O_GEAR_REQ, O_VREF = range(11)
 N_OUT = 11
@@ -167,7 +168,30 @@ def initial_state(mp, ms, prog, v0, w_engine, gear):
 
 
 @njit(cache=True, inline="always")
-def step(mp, ms, prog, t, meas, rx, setp, tx, dt):
+def _finite(a):
+    for i in range(a.shape[0]):
+        if not np.isfinite(a[i]):
+            return False
+    return True
+
+
+@njit(cache=True, inline="always")
+def finite(ms):
+    """Every state the model carries from tick to tick is finite (misc's NaN slots mean "no override" and
+    O_VREF is NaN without a cycle: both left out)."""
+    ok = _finite(ms.engine) and _finite(ms.ecu) and _finite(ms.driver) and _finite(ms.body)
+    for i in range(vehicle.N_WHEELS):
+        ok = ok and _finite(ms.wheels[i]) and _finite(ms.brakes[i])
+    for i in range(O_VREF):
+        ok = ok and np.isfinite(ms.out[i])
+    return ok
+
+
+@njit(cache=True, inline="always")
+def step(mp, ms, prog, t, meas, rx, setp, tx, dt, stop_mps2):
+    """One tick of the model side. stop_mps2 > 0: a safe stop runs (safety.py), and the model side follows
+    it: pedal 0, the brake takes the car to rest at that deceleration, the ECU asks for no shift, and the
+    output dyno setpoints it writes are the targets the stop's dynos follow."""
     ep = mp.engine
     vp = mp.vehicle
     out = ms.out
@@ -196,8 +220,18 @@ def step(mp, ms, prog, t, meas, rx, setp, tx, dt):
     if misc[M_GRADE_SET] == misc[M_GRADE_SET]:
         grade = misc[M_GRADE_SET] / 100.0
     selector = step_value(prog.selector_t, prog.selector_v, t, 3.0)
+    stopping = stop_mps2 > 0.0
     # driver
-    if prog.closed_loop:
+    if stopping:
+        if misc[M_STOPPING] == 0.0:
+            misc[M_STOPPING] = 1.0
+            ms.driver[driver.S_STOP_VREF] = v
+        pedal = 0.0
+        drive_n = (meas[bi.M_OUT_TORQUE_L] + meas[bi.M_OUT_TORQUE_R]) / vp.wheel_radius_m
+        brk = driver.stop_brake(mp.driver, vp, mp.brake, ms.driver, v, grade, drive_n, min(mu_l, mu_r), stop_mps2,
+                                dt)
+        out[O_VREF] = driver.schedule_speed(t, prog.cyc_t, prog.cyc_v) if prog.closed_loop else np.nan
+    elif prog.closed_loop:
         pedal, brk = driver.control(mp.driver, ep, vp, mp.brake, ms.driver, t, v, grade, w_e,
                                     prog.cyc_t, prog.cyc_v, dt)
         out[O_VREF] = driver.schedule_speed(t, prog.cyc_t, prog.cyc_v)
@@ -210,6 +244,11 @@ def step(mp, ms, prog, t, meas, rx, setp, tx, dt):
     gear_req = ecu.shift_schedule(mp.ecu, ms.ecu, rx[RX_GEAR], abs(v) * 3.6, pedal, selector, shifting, dt)
     if misc[M_FORCED_GEAR] > 0.5 and selector == 3.0:
         gear_req = misc[M_FORCED_GEAR]
+        ms.ecu[ecu.S_GEAR_REQ] = gear_req
+    if stopping and selector == 3.0 and rx[RX_TARGET] >= 1.0:
+        # stop mode: ask for the gear the TCU is in or already shifting to, so it starts no shift during the
+        # stop (gear_request is the ECU's own CAN signal: what a real cell's ECU emulation can do to a real TCU)
+        gear_req = rx[RX_TARGET]
         ms.ecu[ecu.S_GEAR_REQ] = gear_req
     t_idle = ecu.idle_torque(mp.ecu, ms.ecu, rpm, ep.idle_speed_rpm, dt)
     t_req = max(engine.map_torque(ep, w_e, pedal), engine.map_torque(ep, w_e, 0.0) + t_idle)
@@ -245,12 +284,16 @@ def step(mp, ms, prog, t, meas, rx, setp, tx, dt):
     # vehicle: wheel speeds become the output dyno setpoints
     if prog.hold_output:
         w_set = schedule_value(prog.wheel_t, prog.wheel_v, t, 0.0)
+        w_now = w_set
+        if stopping:  # no car to brake: the dynos go to rest on the stop's ramp, the model is where they were sent
+            w_now = setp[bi.SP_OUT_SPEED_L]
+            w_set = 0.0
         setp[bi.SP_OUT_SPEED_L] = w_set
         setp[bi.SP_OUT_SPEED_R] = w_set
-        ms.body[vehicle.V_SPEED] = w_set * vp.wheel_radius_m
+        ms.body[vehicle.V_SPEED] = w_now * vp.wheel_radius_m
         ms.body[vehicle.V_DIST] += dt * ms.body[vehicle.V_SPEED]
         for i in range(vehicle.N_WHEELS):
-            ms.wheels[i, vehicle.W_OMEGA] = w_set
+            ms.wheels[i, vehicle.W_OMEGA] = w_now
     else:
         vehicle.step(vp, mp.tire, mp.tire_peaks, mp.brake, ms.body, ms.wheels, ms.brakes, meas[bi.M_OUT_TORQUE_L],
                      meas[bi.M_OUT_TORQUE_R], brk, mu_l, mu_r, 0.5 * (mu_l + mu_r), grade, dt)

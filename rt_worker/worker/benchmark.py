@@ -75,11 +75,17 @@ def realtime_run(bench: str, duration_s: float, max_lost: int) -> dict:
     try:
         kw = {}
         if bench == "udp":
-            port = _port(socket.SOCK_DGRAM)
+            port, can_port = _port(socket.SOCK_DGRAM), _port(socket.SOCK_DGRAM)
+            # the server's bus is its own option; both sides use the default key file (made by the server)
             server = subprocess.Popen([sys.executable, "-m", "rt_worker.cli", "bench-server", "--address",
-                                       f"127.0.0.1:{port}"], stderr=subprocess.PIPE, text=True)
-            server.stderr.readline()
-            kw = {"can": BusConfig("udp_multicast", None, {"port": _port(socket.SOCK_DGRAM)}),
+                                       f"127.0.0.1:{port}", "--can-port", str(can_port)],
+                                      stderr=subprocess.PIPE, text=True)
+            for line in server.stderr:  # a first start logs the new key before it listens
+                if "listening" in line:
+                    break
+            else:
+                raise RuntimeError("til bench-server did not start")
+            kw = {"can": BusConfig("udp_multicast", None, {"port": can_port}),
                   "bench_address": ("127.0.0.1", port), "max_lost": max_lost}
         run = WorkerRun(scenario.load("ftp75"), "realtime", bench, duration_s, publisher=pub, **kw)
         time.sleep(0.5)  # the consumer connects

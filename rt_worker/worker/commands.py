@@ -13,20 +13,52 @@ def _addr(text: str) -> tuple[str, int]:
     return host, int(port)
 
 
+def _bench_address(args):
+    """The UDP bench server's address and the file of the key shared with it."""
+    from rt_worker.worker.udp_bench import DEFAULT_ADDRESS, BenchAddress
+
+    host, port = _addr(args.bench_address) if args.bench_address else DEFAULT_ADDRESS[:2]
+    return BenchAddress(host, port, args.bench_key_file or DEFAULT_ADDRESS.key_file)
+
+
+def _peer(text: str | None):
+    """--peer HOST[:PORT] as (IPv4 address, port or None): the one sender the bench server hears."""
+    if text is None:
+        return None
+    import socket
+
+    host, colon, port = text.rpartition(":") if ":" in text else (text, "", "")
+    if not host or (colon and not port.isdigit()):
+        raise ValueError(f"--peer must be HOST or HOST:PORT, got {text!r}")
+    try:
+        return socket.gethostbyname(host), int(port) if port else None
+    except OSError as e:
+        raise ValueError(f"--peer {text}: cannot resolve {host!r} ({e})") from None
+
+
 def cmd_worker(args) -> int:
     from rt_worker.worker import process
 
     if args.serve:
-        server = process.Server(args.command_address, args.trace_address, args.watchdog, args.can,
-                                _addr(args.bench_address) if args.bench_address else None)
-        print(f"til worker: commands on {server.commands.address}, trace on {args.trace_address}", file=sys.stderr,
-              flush=True)
-        server.serve_forever()
+        from rt_worker.worker import link_keys
+
+        if not args.keys:
+            raise ValueError("til worker --serve: give --keys DIR (the backend's worker-keys folder; made there "
+                             "on first start): without them anyone could command the bench")
+        if args.parent_pid is not None:
+            process.die_with_parent(args.parent_pid)
+        keys = link_keys.ensure(args.keys)
+        with process.InstanceLock(args.lock_file or keys.folder / "worker.lock"):
+            server = process.Server(args.command_address, args.trace_address, args.watchdog, args.can,
+                                    _bench_address(args), keys=keys)
+            print(f"til worker: commands on {server.commands.address}, trace on {args.trace_address} (CURVE, "
+                  f"keys in {keys.folder})", file=sys.stderr, flush=True)
+            server.serve_forever(args.parent_pid)
         return 0
     if not args.scenario:
         raise ValueError("til worker: give --scenario NAME_OR_FILE (or --serve to take commands from a backend)")
     summary = process.run_standalone(args.scenario, args.clock, args.duration, args.bench, args.can,
-                                     _addr(args.bench_address) if args.bench_address else None, args.max_lost)
+                                     _bench_address(args), args.max_lost)
     if args.json:
         print(json.dumps(summary, indent=2, default=float))
     else:
@@ -42,9 +74,13 @@ def cmd_worker(args) -> int:
 
 def cmd_bench_server(args) -> int:
     from rt_worker.worker import udp_bench
+    from rt_worker.worker.can_bus import BusConfig
 
-    host, port = _addr(args.address)
-    return udp_bench.main(host, port, args.drop_after_ticks)
+    can = BusConfig.parse(args.can)
+    if args.can_port is not None:
+        can = BusConfig(can.interface, can.channel, {"port": args.can_port})
+    return udp_bench.main(_addr(args.address), args.key_file or udp_bench.DEFAULT_KEY_FILE, can, _peer(args.peer),
+                          args.drop_after_ticks)
 
 
 def cmd_worker_bench(args) -> int:
@@ -62,6 +98,7 @@ def add_parser(sub) -> None:
     s.add_argument("--duration", type=float, help="simulated seconds (default: the scenario's)")
     s.add_argument("--bench", choices=("inprocess", "udp"), default="inprocess")
     s.add_argument("--bench-address", help="HOST:PORT of `til bench-server` (default 127.0.0.1:47600)")
+    s.add_argument("--bench-key-file", help="a copy of the bench server's link key (default data/bench.key)")
     s.add_argument("--can", help="CAN bus for ECU<->TCU, python-can interface[:channel] (default: virtual "
                                  "in-process; udp_multicast with --bench udp; socketcan:can0 for a real TCU)")
     s.add_argument("--json", action="store_true", help="print the summary as one JSON object")
@@ -69,11 +106,22 @@ def add_parser(sub) -> None:
     s.add_argument("--command-address", default="tcp://127.0.0.1:5555")
     s.add_argument("--trace-address", default="tcp://127.0.0.1:5556")
     s.add_argument("--max-lost", type=int, default=8, help="UDP bench replies lost in a row before a fault")
+    s.add_argument("--keys", help="--serve: folder of the link's CURVE keys (made if missing; til serve makes "
+                                  "DATA/worker-keys); only the backend's key is let in")
+    s.add_argument("--lock-file", help="--serve: one worker per lock file (default KEYS/worker.lock)")
+    s.add_argument("--parent-pid", type=int, help="--serve: exit (after a safe stop) when this process dies")
     s.add_argument("--watchdog", type=float, default=0.5, help="safe stop after this many seconds without a "
                                                                "message from the backend during a run")
     s.set_defaults(func=cmd_worker)
     s = sub.add_parser("bench-server", help="the SimulatedBench behind a UDP link (and the TCU's CAN node)")
     s.add_argument("--address", default="127.0.0.1:47600", help="HOST:PORT to listen on")
+    s.add_argument("--key-file", help="the link key shared with the worker, made (mode 0600) if missing "
+                                      "(default data/bench.key)")
+    s.add_argument("--peer", help="HOST[:PORT]: the only address heard (default: any key holder between runs, "
+                                  "during a run the one that set it up)")
+    s.add_argument("--can", default="udp_multicast", help="the TCU's CAN bus, python-can interface[:channel] "
+                                                          "(never taken from the network)")
+    s.add_argument("--can-port", type=int, help="udp_multicast's UDP port (default python-can's)")
     s.add_argument("--drop-after-ticks", type=int, help="fault injection: stop answering after N ticks of a run")
     s.set_defaults(func=cmd_bench_server)
     s = sub.add_parser("worker-bench", help="lateness of 60 s real-time FTP-75 runs (in-process and UDP bench)")

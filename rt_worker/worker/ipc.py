@@ -36,9 +36,14 @@ import zmq
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from rt_worker.signals import CH, N_CHANNELS, NAMES, TRACE_DTYPE
+from rt_worker.worker import link_keys
+from rt_worker.worker.link_keys import LinkKeys
 
 COMMAND_ADDRESS = "tcp://127.0.0.1:5555"
 TRACE_ADDRESS = "tcp://127.0.0.1:5556"
+# the largest command the worker takes (a load carrying a long cycle inline: 10 h at 10 Hz is ~7 MB of JSON);
+# a bigger one is refused by the client with a clear error instead of zmq silently dropping the connection
+MAX_MESSAGE_BYTES = 32 << 20
 
 # plain ints: pyzmq's enum members cost ~0.7 us more per getsockopt (most of an idle poll) and ~4 us more per
 # send_multipart, which ORs SNDMORE into the flags for every frame
@@ -79,8 +84,18 @@ class Stop(Command):
 
 
 class Estop(Command):
+    """Effective in every state: a running run makes its fast stop, a loaded one is unloaded, a start in
+    the same batch is cancelled; and it latches: load and start are refused until `reset`."""
+
     cmd: ClassVar[str] = "estop"
     reason: str = "operator"
+    user: str | None = None
+
+
+class Reset(Command):
+    """Clears a latched e-stop (the backend audits who did it)."""
+
+    cmd: ClassVar[str] = "reset"
     user: str | None = None
 
 
@@ -106,7 +121,8 @@ class Shutdown(Command):
     cmd: ClassVar[str] = "shutdown"
 
 
-COMMANDS: dict[str, type[BaseModel]] = {m.cmd: m for m in (Load, Start, Stop, Estop, Set, Status, Heartbeat, Shutdown)}
+COMMANDS: dict[str, type[BaseModel]] = {m.cmd: m for m in (Load, Start, Stop, Estop, Reset, Set, Status, Heartbeat,
+                                                            Shutdown)}
 
 
 class CommandError(ValueError):
@@ -167,13 +183,17 @@ class CommandServer:
     """Worker side. ROUTER socket bound at `address` (default tcp://127.0.0.1:5555, loopback only).
 
     `address` may use a wildcard port ("tcp://127.0.0.1:*"); `.address` is then the endpoint actually bound.
+    With `keys` it is a CURVE server: only the backend's key gets through (link_keys.Gate must be running).
     """
 
-    def __init__(self, address: str = COMMAND_ADDRESS, context: zmq.Context | None = None):
+    def __init__(self, address: str = COMMAND_ADDRESS, context: zmq.Context | None = None,
+                 keys: LinkKeys | None = None):
         self._sock = (context or zmq.Context.instance()).socket(zmq.ROUTER)
         self._sock.setsockopt(zmq.LINGER, 0)
-        # a runaway peer is disconnected by zmq instead of making the 4 kHz loop parse megabytes of JSON
-        self._sock.setsockopt(zmq.MAXMSGSIZE, 1 << 20)
+        # a runaway peer is disconnected by zmq instead of making the loop parse an endless message
+        self._sock.setsockopt(zmq.MAXMSGSIZE, MAX_MESSAGE_BYTES)
+        if keys is not None:
+            link_keys.serve_with(self._sock, keys)
         self._sock.bind(address)
         self.address = self._sock.getsockopt_string(zmq.LAST_ENDPOINT)
         # the watchdog's grace period starts when the server does, not at the epoch
@@ -188,7 +208,8 @@ class CommandServer:
         n = 0
         while (max_requests is None or n < max_requests) and sock.getsockopt(_EVENTS) & _POLLIN:
             frames = sock.recv_multipart(_NOBLOCK)
-            self.last_message_monotonic = time.monotonic()  # any request, valid or not, proves the backend lives
+            # any request, valid or not, proves the backend lives: with keys only the backend gets this far
+            self.last_message_monotonic = time.monotonic()
             n += 1
             reply, bug = _handle(frames[-1], handler)
             # frames: [identity, payload] from a DEALER, [identity, b"", payload] from a REQ; echo the envelope.
@@ -233,10 +254,13 @@ class TracePublisher:
     `hwm` bounds the blocks queued in zmq for a slow receiver (the kernel's socket buffers add some more).
     """
 
-    def __init__(self, address: str = TRACE_ADDRESS, context: zmq.Context | None = None, hwm: int = 64):
+    def __init__(self, address: str = TRACE_ADDRESS, context: zmq.Context | None = None, hwm: int = 64,
+                 keys: LinkKeys | None = None):
         self._sock = (context or zmq.Context.instance()).socket(zmq.PUSH)
         self._sock.setsockopt(zmq.LINGER, 0)
         self._sock.setsockopt(zmq.SNDHWM, hwm)
+        if keys is not None:  # a PULL peer without the backend's key never gets a block (PUSH would share them)
+            link_keys.serve_with(self._sock, keys)
         self._sock.bind(address)
         self.address = self._sock.getsockopt_string(zmq.LAST_ENDPOINT)
         self._seq = 0
@@ -357,7 +381,8 @@ class MemoryPublisher:
 
 class WorkerClient:
     """Backend/test side: a DEALER for commands and, with `trace_address`, a PULL for the trace.
-    The trace has one consumer (PUSH load-balances): connect one client per worker."""
+    The trace has one consumer (PUSH load-balances): connect one client per worker. With `keys`, a CURVE
+    client holding the backend's key (a worker serving with keys answers nobody else)."""
 
     def __init__(
         self,
@@ -365,17 +390,23 @@ class WorkerClient:
         trace_address: str | None = None,
         timeout_s: float = 2.0,
         context: zmq.Context | None = None,
+        keys: LinkKeys | None = None,
     ):
         ctx = context or zmq.Context.instance()
         self.timeout_s = timeout_s
         self._ids = itertools.count(1)
-        self._cmd = _connected(ctx, zmq.DEALER, command_address)  # None: a trace-only client
-        self._trace = _connected(ctx, zmq.PULL, trace_address)
+        self._cmd = _connected(ctx, zmq.DEALER, command_address, keys)  # None: a trace-only client
+        self._trace = _connected(ctx, zmq.PULL, trace_address, keys)
 
     def call(self, cmd: str, **args) -> dict:
-        """Send one command and return its reply (ok false is returned, not raised); TimeoutError without one."""
+        """Send one command and return its reply (ok false is returned, not raised); TimeoutError without one,
+        MessageTooLarge (nothing sent) for a command over the worker's MAX_MESSAGE_BYTES."""
         rid = next(self._ids)
-        self._command_socket().send(_dumps({**args, "cmd": cmd, "id": rid}))
+        raw = _dumps({**args, "cmd": cmd, "id": rid})
+        if len(raw) > MAX_MESSAGE_BYTES:
+            raise MessageTooLarge(f"'{cmd}' is {len(raw) / 1e6:.1f} MB, over the worker's limit of "
+                                  f"{MAX_MESSAGE_BYTES / 1e6:.1f} MB")
+        self._command_socket().send(raw)
         return self._reply(lambda r: r.get("id") == rid)
 
     def send_raw(self, raw: bytes) -> dict:
@@ -431,10 +462,16 @@ class WorkerClient:
                 sock.close(linger=0)
 
 
-def _connected(ctx: zmq.Context, kind: int, address: str | None) -> zmq.Socket | None:
+class MessageTooLarge(ValueError):
+    """A command bigger than the worker takes; it was not sent."""
+
+
+def _connected(ctx: zmq.Context, kind: int, address: str | None, keys: LinkKeys | None) -> zmq.Socket | None:
     if address is None:
         return None
     sock = ctx.socket(kind)
     sock.setsockopt(zmq.LINGER, 0)  # unsent requests to a dead worker must not hold up the backend's exit
+    if keys is not None:
+        link_keys.connect_with(sock, keys)
     sock.connect(address)
     return sock

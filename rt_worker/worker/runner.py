@@ -27,7 +27,7 @@ from collections.abc import Callable
 import numpy as np
 
 from rt_worker import safety, sim
-from rt_worker.signals import N_CHANNELS, NAMES
+from rt_worker.signals import N_CHANNELS
 from rt_worker.worker import ticks
 from rt_worker.worker.can_bus import BusConfig, CanNode
 from rt_worker.worker.clock import PERIOD_NS, Lateness, RealtimeSetup, busy_wait_until
@@ -44,7 +44,7 @@ ALLOWED = {
 }
 END_STATE = {safety.R_END: "finished", safety.R_STOP: "finished", safety.R_ESTOP: "aborted",
              safety.R_ALARM: "aborted", safety.R_SHUTDOWN: "aborted", safety.R_WATCHDOG: "aborted",
-             safety.R_FAULT: "faulted"}
+             safety.R_FAULT: "faulted", safety.R_NONFINITE: "aborted"}
 BLOCK_TICKS = 100          # trace rows per published block (25 ms at 4 kHz)
 TIMING_EVENT_TICKS = 4000  # the lateness histogram's figures go out live once a second
 TEARDOWN_LIMIT_S = 30.0    # a safe stop that has not reached rest by then is a fault
@@ -154,14 +154,38 @@ class WorkerRun:
         if self.publisher is not None:
             self.publisher.publish_event(ev)
 
-    def _report_trips(self, tick: int) -> None:
+    def _report_trips(self) -> None:
+        """The trips since the last call, each with the tick and value the limit check kept (a batch block
+        of many ticks reports what ticking one at a time does), in the order they happened."""
         st = self.s.safety_state
-        for k, lim in enumerate(self.s.safety_config.limits):
-            if st.tripped[k] and k not in self._reported:
-                self._reported.add(k)
-                self._emit({"type": "alarm", "level": lim.level, "channel": lim.channel, "low": lim.low,
-                            "high": lim.high, "sim_time_s": (tick + 1) * sim.DT,
-                            "value": float(self.s.row[NAMES.index(lim.channel)])})
+        limits = self.s.safety_config.limits
+        new = sorted((int(st.trip_tick[k]), k) for k in range(len(limits)) if st.tripped[k] and k not in self._reported)
+        for tick, k in new:
+            lim = limits[k]
+            self._reported.add(k)
+            self._emit({"type": "alarm", "level": lim.level, "channel": lim.channel, "low": lim.low,
+                        "high": lim.high, "sim_time_s": (tick + 1) * sim.DT, "value": float(st.trip_value[k])})
+        st.s[safety.S_NEW_TRIPS] = 0.0
+
+    def _link_lost_at_rest(self) -> bool:
+        """With the bench link lost no measurement comes back, so rest cannot be measured: the run ends once
+        the stop's own setpoints are at rest (the drives' communication-loss reaction has taken over)."""
+        s = self.s
+        return self.udp is not None and self.udp.link_failed and safety.setpoints_at_rest(s.safety, s.safety_state,
+                                                                                           s.buf.setp)
+
+    def _rest_text(self) -> str:
+        """What the end state may say about rest: only the measurements can say "at rest"."""
+        if self.s.safety_state.s[safety.S_DONE]:
+            return "at rest"
+        if self._link_lost_at_rest():
+            return "setpoints at rest, rest not measured (bench link lost)"
+        return "rest not reached"
+
+    def _end(self, tick: int) -> None:
+        reason = int(self.s.safety_state.s[safety.S_REASON])
+        why = self.fault if reason == safety.R_FAULT and self.fault else safety.REASONS[reason]
+        self.sm.to(END_STATE[reason], f"{why}; {self._rest_text()}", tick * sim.DT)
 
     def run(self, poll: Callable[[], None] | None = None, heartbeat: Callable[[], float] | None = None) -> dict:
         """Run to the end (or a stop). poll(): called every tick to handle commands; heartbeat(): monotonic
@@ -187,7 +211,8 @@ class WorkerRun:
                 self.sm.to("stopping", f"error in the loop: {self.fault}", self.s.tick * sim.DT)
             self._emergency_teardown()
             if self.sm.state == "stopping":
-                self.sm.to("aborted" if interrupted else "faulted", f"{self.fault}; torque cut", self.s.tick * sim.DT)
+                self.sm.to("aborted" if interrupted else "faulted", f"{self.fault}; torque cut, {self._rest_text()}",
+                           self.s.tick * sim.DT)
         self.wall_s = time.perf_counter() - t0
         if self.udp is not None:
             self.bench_report = self.udp.end()
@@ -199,11 +224,11 @@ class WorkerRun:
 
     def _emergency_teardown(self) -> None:
         """After an error in the loop: a fast stop, ticked with the bare minimum (model half and bench, no
-        commands, CAN or publishing) until the setpoints are at rest, at most TEARDOWN_LIMIT_S."""
+        commands, CAN or publishing) until the measurements are at rest, at most TEARDOWN_LIMIT_S."""
         s = self.s
         st = s.safety_state
+        safety.begin(st, safety.R_FAULT)  # (a stop not yet running starts from the measured speeds)
         st.s[safety.S_REASON] = safety.R_FAULT
-        st.s[safety.S_ACTIVE] = 1.0
         try:
             for _ in range(int(TEARDOWN_LIMIT_S / sim.DT)):
                 tick = s.tick
@@ -217,7 +242,7 @@ class WorkerRun:
                         self.udp.exchange(tick, s.buf.setp, s.buf.meas, s.row)
                     ticks.tick_finish(s.ms, s.safety, st, s.buf, tick, s.row, self.ring, k)
                 s.tick = tick + 1
-                if st.s[safety.S_DONE]:
+                if st.s[safety.S_DONE] or self._link_lost_at_rest():
                     return
         except Exception as e:  # noqa: BLE001 - nothing more can be done from here; the drives' own watchdogs act
             self.fault += f"; teardown failed: {e}"
@@ -270,7 +295,7 @@ class WorkerRun:
                 frames, can_seen = ecu.frames_since(can_seen)
                 pub.publish_can(frames)
             if ss[safety.S_NEW_TRIPS] != 0.0:
-                self._report_trips(tick)
+                self._report_trips()
             if realtime:
                 lat.add_work(time.perf_counter_ns() - started)
                 if tick % TIMING_EVENT_TICKS == 0 and pub is not None:
@@ -278,16 +303,13 @@ class WorkerRun:
             tick += 1
             s.tick = tick
             limit_ticks = self._after_step(tick, limit_ticks)
-            if ss[safety.S_DONE] != 0.0:
+            if ss[safety.S_DONE] != 0.0 or (udp is not None and self._link_lost_at_rest()):
                 break
         if pub is not None and (tick % BLOCK_TICKS):
             pub.publish_block(ring[: tick % BLOCK_TICKS], wait_s)
         if pub is not None:
             pub.publish_can(ecu.frames_since(can_seen)[0])
-        reason = int(ss[safety.S_REASON])
-        end = END_STATE[reason]
-        why = self.fault if reason == safety.R_FAULT and self.fault else safety.REASONS[reason]
-        self.sm.to(end, f"{why}; at rest", tick * sim.DT)
+        self._end(tick)
 
     def _before_step(self, tick: int, n_end: int, poll, heartbeat, watchdog_ns) -> None:
         """Between steps, on every clock: the backend's commands, the watchdog, the scenario's end."""
@@ -333,12 +355,11 @@ class WorkerRun:
             tick += ran
             s.tick = tick
             if ss[safety.S_NEW_TRIPS] != 0.0:
-                self._report_trips(tick - 1)
+                self._report_trips()
             limit_ticks = self._after_step(tick, limit_ticks)
             if ss[safety.S_DONE] != 0.0:
                 break
-        reason = int(ss[safety.S_REASON])
-        self.sm.to(END_STATE[reason], f"{safety.REASONS[reason]}; at rest", tick * sim.DT)
+        self._end(tick)
 
     def summary(self) -> dict:
         """`til sim`'s summary of the scenario (taken at its end; at the stop for a run stopped before it),

@@ -1,95 +1,161 @@
 """The bench over UDP: a separate process runs the SimulatedBench plant, standing in for the drives'
-real-time Ethernet link (`til bench-server`). One datagram each way per tick, sequence-numbered.
+real-time Ethernet link (`til bench-server`). One datagram each way per tick, sequence-numbered, and every
+datagram authenticated with the key both sides share (worker/bench_auth.py: who may talk, and why so).
 
-    worker -> bench   b"TILs" | seq u32 | tick i64 | setpoints f64[N_SETPOINTS]
-    bench -> worker   b"TILm" | seq u32 | tick i64 | measurements f64[N_MEASUREMENTS] | BENCH_CHANNELS f64[..]
-    control           JSON: {"op": "init", "scenario": {...}, "duration_s": s, "can": "iface:chan", "can_options": {}}
-                      -> {"op": "ready"} | {"op": "error", "error": "..."};  {"op": "end"} -> {"op": "ended", ...}
+    worker -> bench   b"TILs" | session u64 | seq u32 | tick i64 | setpoints f64[N_SETPOINTS]        | tag
+    bench -> worker   b"TILm" | session u64 | seq u32 | tick i64 | measurements, BENCH_CHANNELS f64 | tag
+    control           b"TILc" | JSON | tag:
+                      {"op": "hello", "nonce": n}             -> {"op": "challenge", "nonce": n, "session": s}
+                      {"op": "init", "session": s, "scenario": {...}, "duration_s": d}
+                                                              -> {"op": "ready", ...} | {"op": "error", ...}
+                      {"op": "end", "session": s}             -> {"op": "ended", ...}
+
+Nothing from the network names a file or a bus: the init's scenario names library cycles and parameter
+sets, or carries a cycle's samples inline; the TCU's CAN bus is the server's own `--can`. One peer: during
+a run only the address that sent its init (and with `--peer`, only that host or host:port at all) is heard.
+A datagram with a bad tag, from another address, or of another session or an old tick is dropped without
+an answer and counted (`dropped` in the log and in every `ended`).
 
 The bench process is also the TCU's CAN node (the TCU emulation drives the simulated clutches, so it lives
-with the plant): ECU frames arrive over the CAN bus named in the init (udp_multicast across processes).
-A reply that misses its tick's timeout is counted lost, one that arrives later is discarded as late; the
-worker faults after max_consecutive_lost in a row. The bench side has its own link watchdog: no tick for
-LINK_TIMEOUT_S during a run and it drops the run (the drives' communication-loss reaction).
+with the plant). A reply that misses its tick's timeout is counted lost, one that arrives later is
+discarded as late; the worker faults after max_consecutive_lost in a row. The bench side has its own link
+watchdog: no tick for LINK_TIMEOUT_S during a run and it drops the run (the drives' communication-loss
+reaction).
 """
 
 from __future__ import annotations
 
 import copy
 import json
+import math
 import socket
 import struct
 import sys
 import time
+from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
+from rt_worker import cycles, paramset, sim
 from rt_worker import scenario as scenario_mod
-from rt_worker import sim
 from rt_worker.bench import interface as bi
 from rt_worker.bench import tcu
+from rt_worker.worker.bench_auth import TAG_BYTES, Mac, ensure_key, load_key, nonce
 from rt_worker.worker.can_bus import BusConfig, CanNode
 from rt_worker.worker.ticks import bench_server_step
 
-DEFAULT_ADDRESS = ("127.0.0.1", 47600)
-HEADER = struct.Struct("<4sIq")
+DEFAULT_KEY_FILE = Path("data/bench.key")  # beside the backend's default DATA folder (git-ignored)
+
+
+class BenchAddress(NamedTuple):
+    """Where `til bench-server` listens, and the file of the key shared with it."""
+    host: str
+    port: int
+    key_file: str | Path = DEFAULT_KEY_FILE
+
+
+DEFAULT_ADDRESS = BenchAddress("127.0.0.1", 47600)
+HEADER = struct.Struct("<4sQIq")
 SETP_MAGIC, MEAS_MAGIC = b"TILs", b"TILm"
 N_REPLY = bi.N_MEASUREMENTS + len(sim.BENCH_CHANNELS)
+TICK_SIZE = HEADER.size + 8 * bi.N_SETPOINTS + TAG_BYTES
+REPLY_SIZE = HEADER.size + 8 * N_REPLY + TAG_BYTES
 LINK_TIMEOUT_S = 0.2
+DROP_LOG_S = 1.0  # the dropped-datagram counters go to the log at most this often (a flood is not a log flood)
+
+
+def _bus(can: BusConfig) -> dict:
+    return {"interface": can.interface, "channel": can.channel, "options": can.options}
+
+
+def _wire_scenario(sc) -> dict:
+    """The scenario as the init carries it: a cycle that is a local file goes as its samples, never its path."""
+    data = sc.model_dump(mode="json")
+    if isinstance(sc.cycle, str) and sc.cycle not in cycles.LIBRARY:
+        cyc = scenario_mod.resolve_cycle(sc)
+        data["cycle"] = {"name": cyc.name[:100], "time_s": cyc.time_s.tolist(),
+                         "speed_kmh": (cyc.speed_mps * 3.6).tolist()}
+    return data
 
 
 class UdpBench:
-    """The worker's side of the link."""
+    """The worker's side of the link. address: a BenchAddress, or (host, port) with the default key file."""
 
     def __init__(self, address=DEFAULT_ADDRESS, reply_timeout_s: float = 200e-6, max_consecutive_lost: int = 8):
-        self.address = tuple(address)
+        address = BenchAddress(*address)
+        self.mac = Mac(load_key(address.key_file))
+        self.address = (address.host, address.port)
         self.reply_timeout_ns = int(reply_timeout_s * 1e9)
         self.max_consecutive_lost = max_consecutive_lost
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.connect(self.address)
-        self.out = bytearray(HEADER.size + 8 * bi.N_SETPOINTS)
-        self.inb = bytearray(HEADER.size + 8 * N_REPLY + 64)
+        # fixed-size datagrams: the buffers, their views and the MAC's slices are made once, not per tick
+        self.out = bytearray(TICK_SIZE)
+        self.inb = bytearray(REPLY_SIZE + 64)  # room to see that a datagram is too long
         self.reply = np.frombuffer(self.inb, dtype=np.float64, count=N_REPLY, offset=HEADER.size)
-        self.setp_view = np.frombuffer(self.out, dtype=np.float64, offset=HEADER.size)
+        self.setp_view = np.frombuffer(self.out, dtype=np.float64, count=bi.N_SETPOINTS, offset=HEADER.size)
+        self._out_body = memoryview(self.out)[: TICK_SIZE - TAG_BYTES]
+        self._in_body = memoryview(self.inb)[: REPLY_SIZE - TAG_BYTES]
+        self._in_tag = memoryview(self.inb)[REPLY_SIZE - TAG_BYTES: REPLY_SIZE]
+        self.session = 0
         self.seq = 0
-        self.stats = {"sent": 0, "received": 0, "lost": 0, "late": 0, "consecutive_lost": 0, "max_consecutive_lost": 0,
-                      "last_ok_tick": -1}
+        self.stats = {"sent": 0, "received": 0, "lost": 0, "late": 0, "rejected": 0, "consecutive_lost": 0,
+                      "max_consecutive_lost": 0, "last_ok_tick": -1}
 
-    def _control(self, msg: dict, timeout_s: float = 10.0) -> dict:
-        self.sock.settimeout(timeout_s)
+    def _control(self, msg: dict, expect, timeout_s: float) -> dict:
+        """Send one control message, return the first authentic reply that expect(reply) accepts."""
+        deadline = time.monotonic() + timeout_s
         try:
-            self.sock.send(json.dumps(msg).encode())
+            self.sock.send(self.mac.seal(msg))
             while True:
-                data = self.sock.recv(65536)
-                if data[:1] == b"{":
-                    return json.loads(data)
+                self.sock.settimeout(max(deadline - time.monotonic(), 1e-6))
+                body = self.mac.open(self.sock.recv(65536))
+                try:
+                    reply = json.loads(body) if body is not None else None
+                except ValueError:
+                    reply = None
+                if isinstance(reply, dict) and expect(reply):
+                    return reply
+                self.stats["rejected"] += 1
         except (TimeoutError, ConnectionRefusedError) as e:
             raise RuntimeError(f"bench server at {self.address[0]}:{self.address[1]} does not answer "
-                               f"'{msg['op']}' ({e.__class__.__name__}); is `til bench-server` running?") from e
+                               f"'{msg['op']}' ({e.__class__.__name__}); is `til bench-server` running, with "
+                               f"the same key file, and does its --peer let this host in?") from e
         finally:
             self.sock.setblocking(False)
 
     def init(self, sc, duration_s: float | None, can: BusConfig) -> dict:
+        hello = nonce()
+        session = self._control({"op": "hello", "nonce": hello}, lambda r: r.get("op") == "challenge" and
+                                r.get("nonce") == hello and isinstance(r.get("session"), int), 10.0)["session"]
         # generous: on a cold numba cache the server compiles its step before it answers
-        reply = self._control({"op": "init", "scenario": sc.model_dump(mode="json"), "duration_s": duration_s,
-                               "can": f"{can.interface}:{can.channel}" if can.channel else can.interface,
-                               "can_options": can.options}, timeout_s=300.0)
-        if reply.get("op") != "ready":
+        reply = self._control({"op": "init", "session": session, "scenario": _wire_scenario(sc),
+                               "duration_s": duration_s},
+                              lambda r: r.get("session") == session and r.get("op") in ("ready", "error"), 300.0)
+        if reply["op"] != "ready":
             raise RuntimeError(f"bench server refused the run: {reply.get('error', reply)}")
+        if reply.get("can") != _bus(can):  # the server's bus is its own option: frames on two buses never meet
+            raise RuntimeError(f"bench server's TCU is on CAN {reply.get('can')}, this worker's ECU on {_bus(can)}: "
+                               f"give both the same bus (til bench-server --can, til worker --can)")
+        self.session, self.seq = session, 0
         return reply
 
     def end(self) -> dict:
+        session = self.session
         try:
-            return self._control({"op": "end"}, timeout_s=2.0)
+            return self._control({"op": "end", "session": session},
+                                 lambda r: r.get("op") == "ended" and r.get("session") == session, 2.0)
         except RuntimeError as e:
             return {"op": "error", "error": str(e)}
 
     def exchange(self, tick: int, setp: np.ndarray, meas: np.ndarray, row: np.ndarray) -> bool:
         """Send this tick's setpoints, wait up to the reply timeout for the matching reply; on success fill
         the measurements and the bench's trace channels. False: lost (the caller holds the last values)."""
-        self.seq = (self.seq + 1) & 0xFFFFFFFF
-        HEADER.pack_into(self.out, 0, SETP_MAGIC, self.seq, tick)
+        self.seq = (self.seq + 1) & 0xFFFFFFFF  # a run (<= 10 h plus its stop) is far below 2^32 ticks
+        HEADER.pack_into(self.out, 0, SETP_MAGIC, self.session, self.seq, tick)
         self.setp_view[:] = setp
+        self.out[TICK_SIZE - TAG_BYTES:] = self.mac.tag(self._out_body)
         st = self.stats
         try:
             self.sock.send(self.out)
@@ -108,8 +174,12 @@ class UdpBench:
                 if time.perf_counter_ns() > deadline:
                     break
                 continue
-            magic, seq, _ = HEADER.unpack_from(self.inb, 0)
-            if magic != MEAS_MAGIC or n < HEADER.size + 8 * N_REPLY:
+            if n != REPLY_SIZE or not self.mac.ok(self._in_body, self._in_tag):
+                st["rejected"] += 1
+                continue
+            magic, session, seq, _ = HEADER.unpack_from(self.inb, 0)
+            if magic != MEAS_MAGIC or session != self.session:
+                st["rejected"] += 1
                 continue
             if seq != self.seq:
                 st["late"] += 1
@@ -133,34 +203,92 @@ class UdpBench:
         self.sock.close()
 
 
-class BenchServer:
-    """`til bench-server`: the plant behind the UDP link, one run at a time."""
+def _looks_like_path(name: str) -> bool:
+    return "/" in name or "\\" in name or name.startswith(".")
 
-    def __init__(self, address=DEFAULT_ADDRESS, drop_after_ticks: int | None = None, log=print):
+
+def network_scenario(data):
+    """The scenario of an init. Library names and inline data only: nothing from the network names a file."""
+    if not isinstance(data, dict):
+        raise ValueError("init: 'scenario' is the scenario itself (a JSON object), not a name or a path")
+    sc = scenario_mod.parse(data, "init")
+    for what, name, known in (("cycle", sc.cycle, sorted(cycles.LIBRARY)),
+                              ("parameter_set", sc.parameter_set, paramset.list_sets())):
+        if not isinstance(name, str) or name in known:
+            continue
+        why = "a path" if _looks_like_path(name) else "not a library name"
+        raise ValueError(f"init: {what} {name!r} is {why}; the bench server takes library names "
+                         f"({', '.join(known)}){' or the samples inline' if what == 'cycle' else ''}")
+    return sc
+
+
+class BenchServer:
+    """`til bench-server`: the plant behind the UDP link, one run at a time, for the holder of the key.
+
+    peer: (host, port or None) that alone may talk to the server; None: any key holder between runs."""
+
+    INIT_FIELDS = {"op", "session", "scenario", "duration_s"}
+
+    def __init__(self, address, key: bytes, can: BusConfig, peer=None, drop_after_ticks: int | None = None,
+                 log=print):
+        if can.interface == "virtual":
+            raise ValueError("bench-server --can: a `virtual` bus stays inside this process, the worker's ECU "
+                             "cannot reach it (use udp_multicast, or a real bus)")
+        self.mac = Mac(key)
+        self.can = can
+        self.pinned = peer
+        self.drop_after_ticks = drop_after_ticks  # fault injection: stop answering after this many ticks
+        self.log = log
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(tuple(address))
         self.address = self.sock.getsockname()
-        self.drop_after_ticks = drop_after_ticks  # fault injection: stop answering after this many ticks
-        self.log = log
+        self.inb = bytearray(65536)
+        self._tick_body = memoryview(self.inb)[: TICK_SIZE - TAG_BYTES]
+        self._tick_tag = memoryview(self.inb)[TICK_SIZE - TAG_BYTES: TICK_SIZE]
+        self._setp_in = np.frombuffer(self.inb, dtype=np.float64, count=bi.N_SETPOINTS, offset=HEADER.size)
+        self.out = bytearray(REPLY_SIZE)
+        self.out_view = np.frombuffer(self.out, dtype=np.float64, count=N_REPLY, offset=HEADER.size)
+        self._out_body = memoryview(self.out)[: REPLY_SIZE - TAG_BYTES]
         self.run = None
         self.tcu = None
         self.ticks = 0
-        self.peer = None
+        self.peer = None          # the address whose init set the run up
+        self.session = None       # the run's session id (kept after a link-loss drop, so `end` is answered)
+        self.last_seq = 0
+        self.challenge = None     # (session id, address): the one init that may come next
+        self.dropped = {"bad_mac": 0, "wrong_peer": 0, "stale": 0}
+        self._drop_logged = -math.inf
 
-    def _init(self, msg: dict) -> dict:
-        self._drop()
-        sc = scenario_mod.parse(msg["scenario"], "init")
-        s = sim.Simulation(sc, duration_s=msg.get("duration_s"))
-        self.tcu = CanNode("TCU", BusConfig(*(msg.get("can") or "virtual").split(":", 1),
-                                            options=msg.get("can_options") or {}))
-        self.run = s
-        self.ticks = 0
+    def _count_drop(self, why: str) -> None:
+        self.dropped[why] += 1
+        now = time.monotonic()
+        if now - self._drop_logged >= DROP_LOG_S:
+            self._drop_logged = now
+            self.log(f"bench-server: dropped datagrams since start: {self.dropped}")
+
+    def _allowed(self, peer) -> bool:
+        if self.pinned is not None and (peer[0] != self.pinned[0] or self.pinned[1] not in (None, peer[1])):
+            return False
+        return self.run is None or peer == self.peer
+
+    def _init(self, msg: dict, session: int, peer) -> dict:
+        self._drop()  # an init from the peer replaces its run, also one the server then refuses
+        extra = sorted(set(msg) - self.INIT_FIELDS)
+        if extra:
+            raise ValueError(f"init: {', '.join(extra)} not taken from the network (the TCU's CAN bus is the "
+                             f"server's own option, til bench-server --can)")
+        d = msg.get("duration_s")
+        if d is not None and (isinstance(d, bool) or not isinstance(d, int | float) or not 0 < d <= 36000):
+            raise ValueError(f"init: duration_s must be a number of seconds in (0, 36000], not {d!r}")
+        sc = network_scenario(msg.get("scenario"))
+        s = sim.Simulation(sc, duration_s=d)
+        self.tcu = CanNode("TCU", self.can)
+        self.run, self.session, self.peer, self.last_seq, self.ticks = s, session, peer, 0, 0
         self.row = np.zeros_like(s.row)
-        self.out = bytearray(HEADER.size + 8 * N_REPLY)
-        self.out_view = np.frombuffer(self.out, dtype=np.float64, offset=HEADER.size)
         self._warm(s)
-        self.log(f"bench-server: run '{sc.name}' ready, TCU on CAN {msg.get('can')}")
-        return {"op": "ready", "n_reply": N_REPLY}
+        self.log(f"bench-server: run '{sc.name}' ready for {peer[0]}:{peer[1]}, TCU on CAN {self.can} "
+                 f"{self.can.options or ''}")
+        return {"op": "ready", "n_reply": N_REPLY, "can": _bus(self.can)}
 
     def _warm(self, s) -> None:
         """Compile (or load) the step on scratch copies so that the first tick answers in time."""
@@ -173,26 +301,75 @@ class BenchServer:
         self.run, self.tcu = None, None
 
     def _end(self) -> dict:
+        self.session = None
         if self.run is None:
-            return {"op": "ended", "error": "no run"}
+            return {"op": "ended", "error": "no run (dropped after the link was lost)", "dropped": self.dropped}
         s = self.run
         report = {"op": "ended", **s.energy_report(), "final_gear": int(s.ps.tcu[tcu.S_GEAR]), "ticks": self.ticks,
-                  "can": self.tcu.stats}
+                  "can": self.tcu.stats, "dropped": self.dropped}
         self._drop()
+        self.log(f"bench-server: run ended after {self.ticks} ticks; dropped datagrams since start: {self.dropped}")
         return report
 
-    def _tick(self, data: bytes, peer) -> None:
+    def _op(self, msg: dict, peer) -> dict | None:
+        """An authentic control message from an allowed address: its reply, or None (a stale one, dropped)."""
+        op = msg.get("op")
+        if op == "hello":
+            if not isinstance(msg.get("nonce"), int):
+                return {"op": "error", "error": "hello: 'nonce' must be an integer"}
+            self.challenge = (nonce(), peer)
+            return {"op": "challenge", "nonce": msg["nonce"], "session": self.challenge[0]}
+        if op == "init":
+            if self.challenge is None or self.challenge != (msg.get("session"), peer):
+                return None  # an init replayed, or without its hello
+            session, self.challenge = self.challenge[0], None  # good for one init, whatever it brings
+            try:
+                reply = self._init(msg, session, peer)
+            except Exception as e:  # noqa: BLE001 - any bad init is answered, the server keeps serving
+                self.session = None
+                reply = {"op": "error", "error": f"{e.__class__.__name__}: {e}"}
+            return {**reply, "session": session}
+        if op == "end":
+            if self.session is None or msg.get("session") != self.session:
+                return None
+            return {**self._end(), "session": msg["session"]}
+        return {"op": "error", "error": f"unknown op {op!r}"}
+
+    def _control(self, data: bytes, peer) -> None:
+        body = self.mac.open(data)
+        if body is None:
+            return self._count_drop("bad_mac")
+        if not self._allowed(peer):
+            return self._count_drop("wrong_peer")
+        try:
+            msg = json.loads(body)
+            reply = self._op(msg, peer) if isinstance(msg, dict) else {"op": "error", "error": "not a JSON object"}
+        except ValueError as e:
+            reply = {"op": "error", "error": f"not JSON: {e}"}
+        if reply is None:
+            return self._count_drop("stale")
+        self.sock.sendto(self.mac.seal(reply), peer)
+
+    def _tick(self, peer) -> None:
+        if not self.mac.ok(self._tick_body, self._tick_tag):
+            return self._count_drop("bad_mac")
+        if not self._allowed(peer) or peer != self.peer:
+            return self._count_drop("wrong_peer")
+        _, session, seq, tick = HEADER.unpack_from(self.inb, 0)
+        if self.run is None or session != self.session or seq <= self.last_seq:
+            return self._count_drop("stale")  # an old run's tick, a tick replayed, or a tick of no run
+        self.last_seq = seq
         s = self.run
-        _, seq, tick = HEADER.unpack_from(data, 0)
         b = s.buf
-        b.setp[:] = np.frombuffer(data, dtype=np.float64, count=bi.N_SETPOINTS, offset=HEADER.size)
+        b.setp[:] = self._setp_in
         self.tcu.receive_into(b.tcu_rx)
         bench_server_step(s.params.bench, s.ps, b, self.row, self.out_view, bi.N_MEASUREMENTS)
         self.tcu.send_due(tick, b.tcu_tx)
         self.ticks += 1
         if self.drop_after_ticks is not None and self.ticks > self.drop_after_ticks:
             return
-        HEADER.pack_into(self.out, 0, MEAS_MAGIC, seq, tick)
+        HEADER.pack_into(self.out, 0, MEAS_MAGIC, session, seq, tick)
+        self.out[REPLY_SIZE - TAG_BYTES:] = self.mac.tag(self._out_body)
         self.sock.sendto(self.out, peer)
 
     def serve_forever(self) -> None:
@@ -201,34 +378,28 @@ class BenchServer:
             # the link watchdog arms with the first tick: between init and start the worker may wait
             self.sock.settimeout(LINK_TIMEOUT_S if self.run is not None and self.ticks > 0 else None)
             try:
-                data, peer = self.sock.recvfrom(65536)
+                n, peer = self.sock.recvfrom_into(self.inb)
             except TimeoutError:
                 self.log("bench-server: link lost during a run: drives to their safe state, run dropped")
                 self._drop()
                 continue
-            if data[:4] == SETP_MAGIC:
-                # ticks only from the worker that set the run up, and only whole ones
-                if self.run is not None and peer == self.peer and len(data) == HEADER.size + 8 * bi.N_SETPOINTS:
-                    self._tick(data, peer)
-                continue
-            if data[:1] != b"{":
-                continue
-            try:
-                msg = json.loads(data)
-                op = msg.get("op")
-                reply = self._init(msg) if op == "init" else self._end() if op == "end" else \
-                    {"op": "error", "error": f"unknown op {op!r}"}
-                if op == "init" and reply.get("op") == "ready":
-                    self.peer = peer
-            except Exception as e:  # noqa: BLE001 - any bad init is answered, the server keeps serving
-                reply = {"op": "error", "error": f"{e.__class__.__name__}: {e}"}
-            self.sock.sendto(json.dumps(reply).encode(), peer)
+            if n == TICK_SIZE and self.inb[:4] == SETP_MAGIC:
+                self._tick(peer)
+            else:
+                self._control(bytes(self.inb[:n]), peer)
 
 
-def main(host: str, port: int, drop_after_ticks: int | None) -> int:
-    server = BenchServer((host, port), drop_after_ticks, log=lambda m: print(m, file=sys.stderr, flush=True))
+def main(address, key_file, can: BusConfig, peer=None, drop_after_ticks: int | None = None) -> int:
+    def log(m):
+        print(m, file=sys.stderr, flush=True)
+
+    key, made = ensure_key(key_file)
+    server = BenchServer(address, key, can, peer, drop_after_ticks, log)
+    if made:
+        log(f"bench-server: made a new link key in {key_file} (mode 0600); the worker needs a copy of it "
+            f"(til worker --bench udp --bench-key-file FILE)")
     try:
         server.serve_forever()
     except KeyboardInterrupt:
-        pass
+        log(f"bench-server: stopped; dropped datagrams since start: {server.dropped}")
     return 0

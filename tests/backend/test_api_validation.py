@@ -3,6 +3,8 @@ and the catalog is as it was."""
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
 GOOD = {"description": "tip-in", "parameter_set": "reference", "duration_s": 5.0,
@@ -122,3 +124,84 @@ def test_malformed_json_and_oversized_bodies(c):
     assert r.status_code == 413
     r = c.post("/api/runs/nope/values", json={"name": "grade_pct", "value": 1.0})
     assert r.status_code == 404
+
+
+# ------------------------------------------------------------------------ NaN, Infinity, huge numbers
+
+
+def raw(body, token: str) -> bytes:
+    """body as JSON with the string "BAD" written as the bare token (NaN, Infinity, 1e400: Python's json.loads
+    takes all of them)."""
+    return json.dumps(body).replace('"BAD"', token).encode()
+
+
+SC = {"name": "x", **{k: v for k, v in GOOD.items() if k in ("profile", "duration_s")}}
+NONFINITE = [  # (route, body, token, the loc of the bad value)
+    ("/api/runs", {"scenario": {**SC, "output_hold": [[0, 0], [1, "BAD"]]}}, "NaN",
+     ["body", "scenario", "output_hold", 1, 1]),
+    ("/api/runs", {"scenario": {**SC, "output_hold": [[0, 0], [1, "BAD"]]}}, "Infinity",
+     ["body", "scenario", "output_hold", 1, 1]),
+    ("/api/runs", {"scenario": {**SC, "schedules": {"grade_pct": [[0, 0], [20, "BAD"]]}}}, "NaN",
+     ["body", "scenario", "schedules", "grade_pct", 1, 1]),
+    ("/api/runs", {"scenario": {**SC, "limits": [{"channel": "engine_speed_rpm", "level": "alarm", "high": "BAD"}]}},
+     "NaN", ["body", "scenario", "limits", 0, "high"]),
+    ("/api/runs", {"scenario": "ftp75", "duration_s": "BAD"}, "1e400", ["body", "duration_s"]),
+    ("/api/runs/x/values", {"name": "grade_pct", "value": "BAD"}, "NaN", ["body", "value"]),
+    ("/api/runs/x/values", {"name": "grade_pct", "value": "BAD"}, "-Infinity", ["body", "value"]),
+    ("/api/runs/x/values", {"name": "mu_left", "value": "BAD"}, "1e400", ["body", "value"]),
+    ("/api/runs/x/values", {"name": "mu_left", "value": "BAD"}, "1" + "0" * 400, ["body", "value"]),
+    ("/api/scenarios", {"name": "n", "body": {**SC, "overrides": {"vehicle.mass_kg": "BAD"}}}, "NaN",
+     ["body", "body", "overrides", "vehicle.mass_kg"]),
+    ("/api/scenarios/validate", {"name": "n", "body": {**SC, "duration_s": "BAD"}}, "Infinity",
+     ["body", "body", "duration_s"]),
+    ("/api/schedules", {"name": "s", "body": {"grade_pct": [[0, 0], [2, "BAD"]]}}, "NaN",
+     ["body", "body", "grade_pct", 1, 1]),
+    ("/api/calibrations/torque-cut", {"pedals": [0.5, "BAD"]}, "NaN", ["body", "pedals", 1]),
+]
+
+
+@pytest.mark.parametrize("path, body, token, loc", NONFINITE)
+def test_nonfinite_numbers_are_refused_at_parsing_naming_the_field(c, path, body, token, loc):
+    before = [c.get(p).json() for p in ("/api/runs", "/api/scenarios", "/api/schedules")]
+    r = c.post(path, content=raw(body, token), headers={"Content-Type": "application/json"})
+    assert r.status_code == 422, r.text
+    errors = r.json()["detail"]
+    assert [e["loc"] for e in errors] == [loc], errors
+    assert "finite" in errors[0]["msg"]
+    assert [c.get(p).json() for p in ("/api/runs", "/api/scenarios", "/api/schedules")] == before
+
+
+def test_nonfinite_words_inside_strings_are_text(c):
+    r = c.post("/api/schedules", json={"name": "NaN-Infinity-1e400", "body": {"grade_pct": [[0, 0], [2, 1]]}})
+    assert r.status_code == 201, r.text
+    assert c.delete(f"/api/schedules/{r.json()['id']}").status_code == 204
+
+
+@pytest.mark.parametrize("method, path", [
+    ("get", "/api/runs?offset=100000000000000000000"),
+    ("get", "/api/runs?offset=1e20"),
+    ("get", "/api/runs?limit=100000000000000000000"),
+    ("get", "/api/schedules/100000000000000000000"),
+    ("put", "/api/scenarios/100000000000000000000"),
+    ("delete", "/api/tokens/100000000000000000000"),
+    ("get", "/api/scenarios/100000000000000000000"),
+    ("get", "/api/runs/x/csv?rate_hz=nan"),
+    ("get", "/api/runs/x/csv?rate_hz=1e400"),
+])
+def test_huge_or_nonfinite_query_and_path_numbers_are_422(c, method, path):
+    kw = {"json": {"name": "v", "body": {}}} if method == "put" else {}
+    r = getattr(c, method)(path, **kw)
+    assert r.status_code in (404, 422), r.text  # a scenario reference is a name too: no such one is a 404
+    assert r.status_code == 422 or "no scenario" in r.text
+
+
+def test_a_cycle_longer_than_the_duration_cap_is_refused(c):
+    before = c.get("/api/cycles").json()
+    r = c.post("/api/cycles", files={"file": ("long.csv", b"time_s,speed_kmh\n0,0\n1,5\n1000000000,5\n", "text/csv")})
+    assert r.status_code == 422, r.text
+    assert r.json()["detail"][0]["loc"] == ["body", "file"] and "line 4" in r.text and "36000 s" in r.text
+    assert c.get("/api/cycles").json() == before
+    r = c.post("/api/runs", json={"scenario": {"name": "long", "cycle": {"name": "long", "time_s": [0, 1e9],
+                                                                         "speed_kmh": [0, 5]}}})
+    assert r.status_code == 422, r.text
+    assert r.json()["detail"][0]["loc"][:3] == ["body", "scenario", "cycle"] and "36000 s" in r.text

@@ -14,8 +14,8 @@ import pytest
 from rt_worker import scenario, sim
 from rt_worker.signals import as_records
 from rt_worker.worker.can_bus import BusConfig
-from rt_worker.worker.ipc import WorkerClient
 from rt_worker.worker.runner import WorkerRun
+from rt_worker.worker.udp_bench import BenchAddress
 
 SCENARIO = "shift-quality"
 TIL = [sys.executable, "-m", "rt_worker.cli"]
@@ -27,11 +27,11 @@ def _port(kind=socket.SOCK_DGRAM) -> int:
         return s.getsockname()[1]
 
 
-def _bench_server(port, *extra):
-    p = subprocess.Popen([*TIL, "bench-server", "--address", f"127.0.0.1:{port}", *extra],
-                         stderr=subprocess.PIPE, text=True)
-    line = p.stderr.readline()
-    assert "listening" in line, line
+def _bench_server(port, can_bus, key_file, *extra):
+    p = subprocess.Popen([*TIL, "bench-server", "--address", f"127.0.0.1:{port}", "--key-file", str(key_file),
+                          "--can-port", str(can_bus.options["port"]), *extra], stderr=subprocess.PIPE, text=True)
+    lines = [p.stderr.readline() for _ in range(2)]  # the new key (made on this first start), then listening
+    assert "made a new link key" in lines[0] and "listening" in lines[1], lines
     return p
 
 
@@ -41,20 +41,20 @@ def can_bus():
     return BusConfig("udp_multicast", None, {"port": _port()})
 
 
-def _udp_run(port, can_bus, duration, clock="batch", poll=None, **kw):
+def _udp_run(port, can_bus, key_file, duration, clock="batch", poll=None, **kw):
     run = WorkerRun(scenario.load(SCENARIO), clock, "udp", duration, can=can_bus,
-                    bench_address=("127.0.0.1", port), **kw)
+                    bench_address=BenchAddress("127.0.0.1", port, key_file), **kw)
     try:
         return run, run.run(poll)
     finally:
         run.close()
 
 
-def test_udp_bench_gives_the_in_process_trace_within_tolerance(can_bus):
-    port = _port()
-    server = _bench_server(port)
+def test_udp_bench_gives_the_in_process_trace_within_tolerance(can_bus, tmp_path):
+    port, key = _port(), tmp_path / "bench.key"
+    server = _bench_server(port, can_bus, key)
     try:
-        run, summary = _udp_run(port, can_bus, 10.0)
+        run, summary = _udp_run(port, can_bus, key, 10.0)
     finally:
         server.kill()
     ref = sim.simulate(scenario.load(SCENARIO), duration_s=10.0).trace
@@ -68,11 +68,11 @@ def test_udp_bench_gives_the_in_process_trace_within_tolerance(can_bus):
     assert np.mean(got["gear"] == ref["gear"]) > 0.98
 
 
-def test_bench_server_that_stops_answering_is_a_fault_within_n_ticks(can_bus):
-    port = _port()
-    server = _bench_server(port, "--drop-after-ticks", "4000")
+def test_bench_server_that_stops_answering_is_a_fault_within_n_ticks(can_bus, tmp_path):
+    port, key = _port(), tmp_path / "bench.key"
+    server = _bench_server(port, can_bus, key, "--drop-after-ticks", "4000")
     try:
-        run, summary = _udp_run(port, can_bus, 5.0, max_lost=8, udp_timeout_s=0.05)
+        run, summary = _udp_run(port, can_bus, key, 5.0, max_lost=8, udp_timeout_s=0.05)
     finally:
         server.kill()
     stop = next(e for e in summary["events"] if e["to"] == "stopping")
@@ -83,9 +83,9 @@ def test_bench_server_that_stops_answering_is_a_fault_within_n_ticks(can_bus):
     assert tr["input_torque_setpoint_nm"][-1] == 0.0          # the safe stop ran to its end
 
 
-def test_killing_the_bench_server_is_a_fault_within_n_ticks(can_bus):
-    port = _port()
-    server = _bench_server(port)
+def test_killing_the_bench_server_is_a_fault_within_n_ticks(can_bus, tmp_path):
+    port, key = _port(), tmp_path / "bench.key"
+    server = _bench_server(port, can_bus, key)
     killed = {}
 
     def poll():
@@ -95,8 +95,8 @@ def test_killing_the_bench_server_is_a_fault_within_n_ticks(can_bus):
             killed["tick"] = 4000
 
     run_ref = []
-    run = WorkerRun(scenario.load(SCENARIO), "batch", "udp", 5.0, can=can_bus, bench_address=("127.0.0.1", port),
-                    max_lost=8, udp_timeout_s=0.05)
+    run = WorkerRun(scenario.load(SCENARIO), "batch", "udp", 5.0, can=can_bus,
+                    bench_address=BenchAddress("127.0.0.1", port, key), max_lost=8, udp_timeout_s=0.05)
     run_ref.append(run)
     try:
         summary = run.run(poll)
@@ -110,58 +110,22 @@ def test_killing_the_bench_server_is_a_fault_within_n_ticks(can_bus):
 
 # --- the worker serving a backend over ZeroMQ ---
 
-@pytest.fixture
-def served():
-    cmd, trace = f"tcp://127.0.0.1:{_port(socket.SOCK_STREAM)}", f"tcp://127.0.0.1:{_port(socket.SOCK_STREAM)}"
-    p = subprocess.Popen([*TIL, "worker", "--serve", "--command-address", cmd, "--trace-address", trace,
-                          "--watchdog", "0.3"], stderr=subprocess.DEVNULL)
-    client = WorkerClient(cmd, trace, timeout_s=120.0)
-    assert client.call("status")["state"] == "idle"
-    yield p, client, cmd
-    client.close()
-    p.kill()
-    p.wait()
-
-
-def _load_and_start(client, duration=30.0):
-    r = client.call("load", scenario=SCENARIO, clock="realtime", duration_s=duration)
-    assert r["ok"], r
-    assert client.call("start")["ok"]
-
-
-def _events_until(client, pred, timeout_s=20.0):
-    events, blocks = [], []
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        msg = client.recv(0.5)
-        if msg is None:
-            continue
-        kind, head, rows = msg
-        if kind == "trace":
-            blocks.append(rows)
-        else:
-            events.append(head)
-            if pred(head):
-                return events, blocks
-    raise AssertionError(f"no such event within {timeout_s} s; got {events}")
-
-
 def test_killing_the_backend_stops_the_run_within_the_watchdog_time(served):
-    _, client, cmd = served
+    cmd, keys = served.cmd, served.keys
     beat = subprocess.Popen([sys.executable, "-c", (
-        "import time\nfrom rt_worker.worker.ipc import WorkerClient\n"
-        f"c = WorkerClient({cmd!r})\n"
+        "import time\nfrom rt_worker.worker.ipc import WorkerClient\nfrom rt_worker.worker import link_keys\n"
+        f"c = WorkerClient({cmd!r}, keys=link_keys.load({str(keys.folder)!r}))\n"
         "while True:\n    c.call('heartbeat')\n    time.sleep(0.05)\n")])
     try:
         time.sleep(1.0)  # the backend (that process) is beating
-        _load_and_start(client)
-        _events_until(client, lambda e: e.get("to") == "running")
+        served.load_and_start()
+        served.events_until(lambda e: e.get("to") == "running")
         time.sleep(3.0)  # under way, so the safe stop has torque to ramp off and speed to take away
         beat.kill()
         t_kill = time.time()
     finally:
         beat.kill()
-    events, blocks = _events_until(client, lambda e: e.get("to") == "aborted", 30.0)
+    events, blocks = served.events_until(lambda e: e.get("to") == "aborted", 30.0)
     stop = next(e for e in events if e.get("to") == "stopping")
     assert stop["reason"] == "watchdog"
     assert stop["wall_time"] - t_kill <= 0.3 + 0.1
@@ -173,15 +137,15 @@ def test_killing_the_backend_stops_the_run_within_the_watchdog_time(served):
 
 
 def test_estop_over_zeromq_acts_within_one_tick(served):
-    _, client, _ = served
-    _load_and_start(client)
-    _events_until(client, lambda e: e.get("to") == "running")
+    client = served.client
+    served.load_and_start()
+    served.events_until(lambda e: e.get("to") == "running")
     t0 = time.monotonic()
     while time.monotonic() - t0 < 1.0:
         client.call("heartbeat")
         time.sleep(0.05)
     assert client.call("estop", reason="test", user="pytest")["ok"]
-    events, blocks = _events_until(client, lambda e: e.get("to") == "aborted", 30.0)
+    events, blocks = served.events_until(lambda e: e.get("to") == "aborted", 30.0)
     op = next(e for e in events if e.get("type") == "operator")
     stop = next(e for e in events if e.get("to") == "stopping")
     assert op["user"] == "pytest" and stop["reason"] == "e-stop"
@@ -192,10 +156,10 @@ def test_estop_over_zeromq_acts_within_one_tick(served):
 
 
 def test_unknown_or_malformed_commands_get_an_error_and_change_nothing(served):
-    _, client, _ = served
+    client = served.client
     before = client.call("status")
     for reply in (client.call("launch"), client.send_raw(b"{not json"), client.call("set", name="grade_pct"),
-                  client.call("start"), client.call("estop"), client.call("load", scenario="no-such-scenario"),
+                  client.call("start"), client.call("stop"), client.call("load", scenario="no-such-scenario"),
                   client.call("load", scenario=SCENARIO, clock="sometimes")):
         assert reply["ok"] is False and reply["error"]
     after = client.call("status")
@@ -211,7 +175,7 @@ def test_unknown_or_malformed_commands_get_an_error_and_change_nothing(served):
     assert client.call("status")["state"] == "ready"
     assert client.call("set", name="mu_left", value=9.0)["ok"] is False          # outside the schedule range
     assert client.call("start")["ok"]
-    summary = _events_until(client, lambda e: e.get("type") == "summary", 60.0)[0][-1]["summary"]
+    summary = served.events_until(lambda e: e.get("type") == "summary", 60.0)[0][-1]["summary"]
     assert summary["scenario"] == SCENARIO and summary["state"] == "finished"   # the first load ran
 
 

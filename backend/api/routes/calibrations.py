@@ -1,7 +1,7 @@
 from fastapi import APIRouter, HTTPException, Request
 from sqlalchemy import select
 
-from backend.api.deps import DB, Operator, Viewer
+from backend.api.deps import DB, Admin, Operator, Viewer
 from backend.db import CalibrationRow
 from backend.schemas import CalibrationIn, CalibrationOut
 from backend.services import catalog
@@ -27,7 +27,8 @@ def _get(db, job_id: str) -> CalibrationRow:
 @router.post("/torque-cut", response_model=CalibrationOut, status_code=201,
              summary="Start a torque-cut calibration (upshifts x pedals, in batch simulation)",
              description="Answers at once (state queued); poll GET /api/calibrations/{id} for progress and the "
-                         "result; POST .../apply writes the table the ECU reads. One calibration at a time.")
+                         "result; POST .../apply (admin) makes its table the one the ECU reads. One calibration "
+                         "at a time.")
 def start(item: CalibrationIn, request: Request, who: Operator) -> CalibrationOut:
     if item.parameter_set not in paramset.list_sets():  # a name, never a path
         raise catalog.error(["body", "parameter_set"], f"unknown parameter set '{item.parameter_set}' "
@@ -55,8 +56,13 @@ def cancel(job_id: str, db: DB, request: Request, _: Operator) -> CalibrationOut
 
 
 @router.post("/{job_id}/apply", response_model=CalibrationOut,
-             summary="Write a finished calibration's table to the parameter set (atomically)")
-def apply(job_id: str, db: DB, request: Request, who: Operator) -> CalibrationOut:
+             summary="Make a finished calibration's table the one the ECU reads (admin)",
+             description="Writes it (atomically) as the overlay DATA/params/<set>/torque_cut.json, which the "
+                         "worker reads over maps/params/<set>/; the source tree is never written. Refused (409) "
+                         "when the job is not finished, or when the set's table changed since the job ran "
+                         "(another calibration applied meanwhile): the result would be stale.",
+             responses={409: {"description": "not finished, or stale (the table changed since the job ran)"}})
+def apply(job_id: str, db: DB, request: Request, who: Admin) -> CalibrationOut:
     _get(db, job_id)
     row = request.app.state.calibrations.apply(job_id, who.name)
     return _out(row)

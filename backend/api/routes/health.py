@@ -11,7 +11,9 @@ def health(request: Request) -> Health:
     m = request.app.state.manager
     link = m.link
     active = m.active
-    return Health(status="ok" if link.connected else "degraded", version=software_version(),
+    ok = link.connected and not m.faults
+    return Health(status="ok" if ok else "degraded", version=software_version(),
                   worker={"connected": link.connected, "pid": link.pid, "spawned": link.spawn,
                           "lost_reason": link.lost_reason, "restarts": link.restarts},
-                  active_run=active.id if active else None, live=request.app.state.hub.stats)
+                  active_run=active.id if active else None, estop_latched=m.latch.latched, estop=m.latch.view(),
+                  faults=list(m.faults), live=request.app.state.hub.stats)

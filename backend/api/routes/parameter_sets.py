@@ -13,12 +13,13 @@ def _load(name: str) -> paramset.ParameterSet:
     return paramset.load(name)
 
 
-@router.get("", response_model=list[ParameterSetSummary], summary="Parameter sets in maps/params")
+@router.get("", response_model=list[ParameterSetSummary], summary="Parameter sets in maps/params, with their overlays")
 def list_sets(_: Viewer) -> list[ParameterSetSummary]:
     out = []
     for name in paramset.list_sets():
         ps = _load(name)
-        out.append(ParameterSetSummary(name=name, sha256=ps.sha256, components=sorted(ps.values)))
+        out.append(ParameterSetSummary(name=name, sha256=ps.sha256, components=sorted(ps.values),
+                                       overlaid=list(ps.overlaid)))
     return out
 
 
@@ -26,4 +27,5 @@ def list_sets(_: Viewer) -> list[ParameterSetSummary]:
             "or the unit in the key)")
 def get_set(name: str, _: Viewer) -> ParameterSetOut:
     ps = _load(name)
-    return ParameterSetOut(name=name, sha256=ps.sha256, components=sorted(ps.values), values=ps.values)
+    return ParameterSetOut(name=name, sha256=ps.sha256, components=sorted(ps.values), overlaid=list(ps.overlaid),
+                           values=ps.values)

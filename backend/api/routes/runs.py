@@ -1,16 +1,17 @@
-import hashlib
-import os
-from datetime import datetime
+import asyncio
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Annotated, Literal
+from urllib.parse import parse_qsl, quote, urlencode
 
-from fastapi import APIRouter, HTTPException, Query
+from fastapi import APIRouter, Depends, HTTPException, Query
 from fastapi.responses import FileResponse
 from sqlalchemy import select
 
-from backend.api.deps import DB, Manager, Operator, Viewer
+from backend import auth
+from backend.api.deps import DB, CsvQuery, Downloader, Manager, Operator, TicketKey, Viewer, ticket_query
 from backend.db import OperatorAction, RunRow
-from backend.schemas import ActionOut, RunDetail, RunIn, RunOut, SetIn, StopOut
+from backend.schemas import ActionOut, RunDetail, RunIn, RunOut, SetIn, StopOut, TicketIn, TicketOut
 from backend.services import catalog, exports
 from backend.services.runs import ACTIVE
 
@@ -41,8 +42,9 @@ def _get(db, run_id: str) -> RunRow:
              description="Loads the scenario on the worker and starts it; answers at once with the run's id and "
                          "state 'loading'. Poll GET /api/runs/{id} (or watch WS /api/live) for its state; once it "
                          "ended, `summary` has the fields of `til sim --json`. One run at a time: 409 while "
-                         "another is active.",
-             responses={409: {"description": "a run is active"}, 503: {"description": "no worker"}})
+                         "another is active, and while an e-stop is latched.",
+             responses={409: {"description": "a run is active, or the e-stop is latched"},
+                        503: {"description": "no worker"}, 507: {"description": "not enough free disk"}})
 def start_run(item: RunIn, db: DB, manager: Manager, who: Operator) -> RunOut:
     loc = ["body", "scenario"]
     if isinstance(item.scenario, dict):
@@ -62,7 +64,7 @@ def start_run(item: RunIn, db: DB, manager: Manager, who: Operator) -> RunOut:
 def list_runs(db: DB, manager: Manager, _: Viewer,
               scenario: str | None = None, state: str | None = None, clock: Literal["realtime", "batch"] | None = None,
               started_by: str | None = None, since: datetime | None = None, until: datetime | None = None,
-              limit: Annotated[int, Query(ge=1, le=1000)] = 100, offset: Annotated[int, Query(ge=0)] = 0):
+              limit: Annotated[int, Query(ge=1, le=1000)] = 100, offset: Annotated[int, Query(ge=0, le=2**62)] = 0):
     q = select(RunRow).order_by(RunRow.created_at.desc())
     for col, value in ((RunRow.scenario_name, scenario), (RunRow.state, state), (RunRow.clock, clock),
                        (RunRow.started_by, started_by)):
@@ -86,7 +88,8 @@ def run_actions(run_id: str, db: DB, _: Viewer) -> list[OperatorAction]:
     return list(db.scalars(select(OperatorAction).where(OperatorAction.run_id == run_id).order_by(OperatorAction.id)))
 
 
-@router.post("/runs/{run_id}/stop", response_model=StopOut, summary="Stop a run (controlled safe stop)")
+@router.post("/runs/{run_id}/stop", response_model=StopOut, summary="Stop a run (controlled safe stop)",
+             description="Before the start (loading, ready) it cancels the run: it ends aborted without moving.")
 def stop_run(run_id: str, db: DB, manager: Manager, who: Operator) -> StopOut:
     _get(db, run_id)
     return StopOut(**manager.stop(run_id, who.name))
@@ -99,49 +102,57 @@ def set_value(run_id: str, item: SetIn, db: DB, manager: Manager, who: Operator)
     return SetIn(**manager.set_value(run_id, item.name, item.value, who.name))
 
 
-@router.post("/estop", response_model=StopOut, summary="E-stop: torque to zero at once, dynos to rest",
-             description="Allowed to every role. With no run in progress the press is answered, effective false.")
-def estop(manager: Manager, who: Viewer) -> StopOut:
-    return StopOut(**manager.estop(who.name))
+def _archive(row: RunRow) -> Path:
+    """The run's MCAP archive, or the reason there is none (409 while it runs, 404)."""
+    if row.state in ACTIVE:
+        raise HTTPException(409, f"run {row.id} is {row.state}: its archive is written when it ends")
+    mcap = Path(row.archive_dir) / "run.mcap"
+    if not mcap.exists():
+        raise HTTPException(404, f"run {row.id} has no archive ({row.state}: {row.reason})")
+    return mcap
+
+
+def _archived(run_id: str, db: DB) -> Path:
+    return _archive(_get(db, run_id))  # a dependency: the catalog is read in the thread pool, not on the loop
+
+
+@router.post("/runs/{run_id}/tickets", response_model=TicketOut, status_code=201,
+             summary="A short-lived link to one of the run's files, for a browser download or the rerun viewer",
+             description="The URL carries `?ticket=` (signed by the server, good for this file and, for a CSV, "
+                         "this rate and these channels, for a few minutes, while your token is valid) instead "
+                         "of your token: URLs end up in browser and shell history.")
+def make_ticket(run_id: str, item: TicketIn, mcap: Annotated[Path, Depends(_archived)], key: TicketKey,
+                who: Viewer) -> TicketOut:
+    csv = exports.csv_request(item.rate_hz, None if item.channels is None else ",".join(item.channels), "body")
+    query = ticket_query(item.kind, csv)
+    text, t = auth.make_ticket(key, run_id, item.kind, query, who)
+    url = f"/api/runs/{quote(run_id)}/{item.kind}?" + urlencode([*parse_qsl(query), ("ticket", text)], safe=",")
+    return TicketOut(url=url, kind=item.kind, expires_at=datetime.fromtimestamp(t.expires, UTC))
 
 
 @router.get("/runs/{run_id}/{kind}", summary="Download the run's MCAP archive, rerun recording, or an MF4/CSV export",
+            description="With the bearer token, or a `ticket` from POST /api/runs/{id}/tickets. Exports are made "
+                        "on the first request (one file per distinct CSV rate and channel set), in worker "
+                        "processes of their own; the request waits for it without holding a thread.",
             response_class=FileResponse,
             responses={200: {"content": {"application/octet-stream": {}, "text/csv": {}}}, 409: {}})
-def download(run_id: str, kind: Literal["mcap", "rrd", "mf4", "csv"], db: DB, _: Viewer,
-             rate_hz: Annotated[float, Query(gt=0, le=4000, description="CSV rows per second")] = 100.0,
-             channels: Annotated[str | None, Query(description="CSV: comma-separated channel names")] = None):
-    row = _get(db, run_id)
-    if row.state in ACTIVE:
-        raise HTTPException(409, f"run {run_id} is {row.state}: its archive is written when it ends")
-    folder = Path(row.archive_dir)
-    mcap = folder / "run.mcap"
-    if not mcap.exists():
-        raise HTTPException(404, f"run {run_id} has no archive ({row.state}: {row.reason})")
+async def download(run_id: str, kind: Literal["mcap", "rrd", "mf4", "csv"], csv: CsvQuery,
+                   mcap: Annotated[Path, Depends(_archived)], _: Downloader):
     name, media = FILES[kind]
-    path = folder / name
+    path = mcap.with_name(name)
     if kind == "csv":
-        names = [c for c in channels.split(",") if c] if channels else None
-        tag = f"{rate_hz:g}" + (f"-{hashlib.sha256(','.join(names).encode()).hexdigest()[:10]}" if names else "")
-        path = folder / f"run-{tag}.csv"
-        _export(path, lambda tmp: exports.export_csv(mcap, tmp, rate_hz=rate_hz, channels=names))
+        path = mcap.with_name(exports.csv_file_name(*csv))
+        await _export(exports.POOL.csv(mcap, path, *csv))
     elif kind == "mf4":
-        _export(path, lambda tmp: exports.export_mf4(mcap, tmp))
+        await _export(exports.POOL.mf4(mcap, path))
     elif not path.exists():
         raise HTTPException(404, f"run {run_id} has no {kind} file")
     return FileResponse(path, media_type=media, filename=f"{run_id}.{kind}")
 
 
-def _export(path: Path, write) -> None:
-    """Exports are made once, on first request, under a temporary name: a failed one leaves nothing."""
-    if path.exists():
-        return
-    tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")  # the suffix stays: asammdf would add its own
+async def _export(job) -> None:
+    """Waits for an export job (exports.ExportPool) without holding a thread; a bad request is a 422."""
     try:
-        write(tmp)
-    except BaseException as e:
-        tmp.unlink(missing_ok=True)
-        if isinstance(e, ValueError):  # e.g. an unknown channel name, a rate that does not divide 4000
-            raise catalog.error(["query"], str(e)) from None
-        raise
-    os.replace(tmp, path)
+        await asyncio.wrap_future(job)
+    except ValueError as e:  # e.g. a channel this archive does not have
+        raise catalog.error(["query"], str(e)) from None

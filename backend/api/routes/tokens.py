@@ -1,4 +1,4 @@
-from fastapi import APIRouter, HTTPException
+from fastapi import APIRouter, HTTPException, Request
 from sqlalchemy import select
 
 from backend import auth
@@ -26,9 +26,12 @@ def list_tokens(db: DB, _: Admin) -> list[Token]:
     return list(db.scalars(select(Token).order_by(Token.id)))
 
 
-@router.delete("/{token_id}", response_model=TokenOut, summary="Revoke a token")
-def revoke_token(token_id: Id, db: DB, _: Admin) -> Token:
+@router.delete("/{token_id}", response_model=TokenOut, summary="Revoke a token",
+               description="From now on the token is refused everywhere, its download tickets too; its open live "
+                           "WebSockets are closed with code 4401.")
+def revoke_token(token_id: Id, db: DB, request: Request, _: Admin) -> Token:
     row = auth.revoke(db, token_id)
     if row is None:
         raise HTTPException(404, f"no token {token_id}")
+    request.app.state.hub.revoke_token(token_id)
     return row
