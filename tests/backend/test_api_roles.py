@@ -62,11 +62,13 @@ def test_a_viewer_reads(backend, tokens, path):
     assert backend.client(tokens["viewer"]).get(path).status_code == 200
 
 
-def test_every_role_may_estop(backend, tokens):
+def test_every_role_may_estop_and_an_operator_resets_it(backend, tokens):
     for token in (tokens["viewer"], tokens["operator"], backend.admin_token):
         r = backend.client(token).post("/api/estop")
         assert r.status_code == 200, r.text
-        assert r.json()["effective"] is False  # nothing was running
+        assert r.json()["effective"] is True and r.json()["latched"] is True  # the worker acknowledged it
+    assert backend.client(tokens["viewer"]).post("/api/estop/reset").status_code == 403
+    assert backend.client(tokens["operator"]).post("/api/estop/reset").status_code == 200
 
 
 @pytest.mark.parametrize("method, path, kw", TOKENS)

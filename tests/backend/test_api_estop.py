@@ -1,0 +1,93 @@
+"""The e-stop through the API (issue 12): effective in every state, never behind other work, latched until
+an audited reset; a stop before the start cancels it. A real backend with its spawned worker."""
+
+import threading
+
+from sqlalchemy import select
+
+from backend.db import OperatorAction
+
+LONG = {"scenario": "ftp75", "clock": "realtime", "duration_s": 120.0}
+
+
+def _states(backend, run_id):
+    events = backend.client().get(f"/api/runs/{run_id}").json()["summary"] or {}
+    return [e.get("to") for e in events.get("events", [])]
+
+
+def _reset(backend):
+    r = backend.client().post("/api/estop/reset")
+    assert r.status_code == 200, r.text
+
+
+def test_estop_while_loading_cancels_the_run_and_latches(backend):
+    c = backend.client()
+    r = c.post("/api/runs", json=LONG)
+    assert r.status_code == 201 and r.json()["state"] == "loading"
+    run_id = r.json()["id"]
+    press = c.post("/api/estop")
+    assert press.status_code == 200 and press.json()["latched"] is True and press.json()["run"] == run_id
+    run = backend.wait_run(run_id)
+    assert run["state"] == "aborted" and "e-stop" in run["reason"]
+    assert run["started_at"] is None and "running" not in _states(backend, run_id)  # it never moved
+    h = c.get("/api/health").json()
+    assert h["estop_latched"] is True and h["estop"]["by"] == "admin" and h["active_run"] is None
+    refused = c.post("/api/runs", json=LONG)
+    assert refused.status_code == 409 and "e-stop latched" in refused.json()["detail"]
+    _reset(backend)
+    assert c.get("/api/health").json()["estop_latched"] is False
+    with backend.app.state.db.sessions() as s:
+        actions = [a.action for a in s.scalars(select(OperatorAction).order_by(OperatorAction.id))]
+    assert actions[-2:] == ["estop", "estop_reset"]  # audited, in order
+
+
+def test_stop_before_the_start_cancels_it_without_latching(backend):
+    c = backend.client()
+    run_id = c.post("/api/runs", json=LONG).json()["id"]
+    r = c.post(f"/api/runs/{run_id}/stop")
+    assert r.status_code == 200 and r.json()["effective"] is True and r.json()["latched"] is False
+    run = backend.wait_run(run_id)
+    assert run["state"] == "aborted" and "before the start" in run["reason"] and run["started_at"] is None
+    again = c.post("/api/runs", json={"scenario": "ftp75", "clock": "batch", "duration_s": 1.0})
+    assert again.status_code == 201
+    assert backend.wait_run(again.json()["id"])["state"] == "finished"
+
+
+def test_estop_reaches_the_worker_whatever_the_backend_believes(backend):
+    link = backend.app.state.manager.link
+    # a run the backend's run manager knows nothing of (as a lost message or a bug would leave it)
+    assert link.call("load", scenario="shift-quality", clock="realtime", duration_s=60.0)["ok"]
+    assert link.call("start")["ok"]
+    assert backend.client().get("/api/health").json()["active_run"] is None
+    press = backend.client().post("/api/estop").json()
+    assert press["effective"] is True and press["run"] is None
+    status = link.call("status", timeout_s=5.0)
+    assert status["state"] in ("stopping", "aborted") and status["estop_latched"] is not None
+    _reset_when_at_rest(backend, link)
+
+
+def _reset_when_at_rest(backend, link):
+    import time
+
+    deadline = time.monotonic() + 60
+    while link.call("status")["state"] not in ("aborted", "finished", "idle") and time.monotonic() < deadline:
+        time.sleep(0.2)
+    _reset(backend)
+
+
+def test_estop_is_not_held_up_by_a_command_in_flight(backend):
+    """A load that compiles holds the command lock for a minute; the e-stop has its own socket and lock."""
+    link = backend.app.state.manager.link
+    result = {}
+    with link._lock:  # the command path is busy, as during a long load
+        t = threading.Thread(target=lambda: result.update(r=backend.client().post("/api/estop")))
+        t.start()
+        t.join(timeout=20)
+        assert not t.is_alive(), "the e-stop waited behind the command lock"
+    assert result["r"].status_code == 200 and result["r"].json()["effective"] is True
+    _reset(backend)
+
+
+def test_reset_is_refused_when_nothing_is_latched(backend):
+    r = backend.client().post("/api/estop/reset")
+    assert r.status_code == 409 and "not latched" in r.json()["detail"]
