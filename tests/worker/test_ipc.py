@@ -19,6 +19,7 @@ EXAMPLES = {
     "start": {},
     "stop": {"reason": "end of test"},
     "estop": {"reason": "smoke", "user": "ana"},
+    "reset": {"user": "ana"},
     "set": {"name": "mu_left", "value": 0.3},
     "status": {},
     "heartbeat": {},
