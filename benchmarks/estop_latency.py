@@ -51,8 +51,9 @@ def _two_hour_cycle() -> dict:
 class Cell:
     def __init__(self, data: Path):
         self.port = _port()
+        self.log = open(data.parent / f"{data.name}-serve.log", "wb")  # noqa: SIM115 - the server's, while it runs
         self.proc = subprocess.Popen([sys.executable, "-m", "rt_worker.cli", "serve", "--data", str(data),
-                                      "--port", str(self.port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                                      "--port", str(self.port)], stdout=self.log, stderr=self.log)
         self.url = f"http://127.0.0.1:{self.port}"
         for _ in range(900):
             try:
@@ -77,6 +78,7 @@ class Cell:
     def close(self) -> None:
         self.proc.terminate()
         self.proc.wait(60)
+        self.log.close()
 
 
 def _exports(cell: Cell, run_id: str, stop: threading.Event, counts: dict) -> None:
@@ -88,8 +90,11 @@ def _exports(cell: Cell, run_id: str, stop: threading.Event, counts: dict) -> No
         with httpx.Client(base_url=cell.url, headers=cell.headers, timeout=600) as c:
             while not stop.is_set():
                 pick = ",".join(sorted(rng.sample(chans, 6)))
-                r = c.get(f"/api/runs/{run_id}/csv", params={"rate_hz": 100, "channels": pick})
-                counts[r.status_code] = counts.get(r.status_code, 0) + 1
+                try:
+                    key = c.get(f"/api/runs/{run_id}/csv", params={"rate_hz": 100, "channels": pick}).status_code
+                except httpx.HTTPError as e:
+                    key = type(e).__name__
+                counts[key] = counts.get(key, 0) + 1
 
     threads = [threading.Thread(target=one, args=(k,), daemon=True) for k in range(48)]
     for t in threads:
@@ -102,8 +107,9 @@ def _exports(cell: Cell, run_id: str, stop: threading.Event, counts: dict) -> No
 def _press_running(cell: Cell, scenario, presses: int) -> list[float]:
     lat = []
     for _ in range(presses):
-        run_id = cell.http.post("/api/runs", json={"scenario": scenario, "clock": "realtime",
-                                                   "duration_s": 600.0}).json()["id"]
+        r = cell.http.post("/api/runs", json={"scenario": scenario, "clock": "realtime", "duration_s": 600.0})
+        assert r.status_code == 201, r.text
+        run_id = r.json()["id"]
         cell.wait(run_id, ("running",))
         time.sleep(1.5)
         sent = time.time()

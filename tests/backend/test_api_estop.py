@@ -91,3 +91,19 @@ def test_estop_is_not_held_up_by_a_command_in_flight(backend):
 def test_reset_is_refused_when_nothing_is_latched(backend):
     r = backend.client().post("/api/estop/reset")
     assert r.status_code == 409 and "not latched" in r.json()["detail"]
+
+
+def test_a_two_hour_cycle_inline_loads_and_an_oversized_one_is_refused_with_its_size(backend):
+    """Observation 6: a legitimate 2 h cycle at 10 Hz (1.5 MB of JSON) was over the worker's 1 MiB message
+    limit, zmq dropped the backend and the start waited 900 s."""
+    t = [round(0.1 * k, 1) for k in range(72000)]
+    v = [round(30.0 + 20.0 * ((k // 600) % 2), 1) if 10 < k < 71990 else 0.0 for k in range(72000)]
+    body = {"name": "two-hours", "cycle": {"name": "long", "time_s": t, "speed_kmh": v}}
+    c = backend.client()
+    r = c.post("/api/runs", json={"scenario": body, "clock": "batch", "duration_s": 2.0})
+    assert r.status_code == 201, r.text
+    assert backend.wait_run(r.json()["id"], timeout_s=120)["state"] == "finished"
+    # bigger than any request the API takes (20 MB, under the worker's 32 MB): refused at once, with the limit
+    huge = {**body, "description": "x" * (21 << 20)}
+    r = c.post("/api/runs", json={"scenario": huge, "clock": "batch", "duration_s": 2.0})
+    assert r.status_code == 413 and "20000000 bytes" in r.text
