@@ -155,23 +155,29 @@ class WorkerLink:
         return False
 
     def close(self) -> None:
+        """Shut the worker down (on the priority socket: a load may hold the command lock for minutes); a
+        spawned one gets OLD_WORKER_STOP_S for a safe stop of a run in progress, then it is killed."""
         self._stop.set()
         with contextlib.suppress(WorkerUnavailable):
             if self.connected:
-                self.call("shutdown", timeout_s=1.0)
+                self.priority_call("shutdown", timeout_s=1.0)
         for t in self._threads:
             t.join(timeout=3.0)
         if self.proc is not None:
             try:
-                self.proc.wait(timeout=5.0)
+                self.proc.wait(timeout=OLD_WORKER_STOP_S)
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait()
-        with self._lock, self._priority_lock:
-            for c in (self.client, self.priority):
-                if c is not None:
-                    c.close()
-            self.client = self.priority = None
+        for lock, name in ((self._priority_lock, "priority"), (self._lock, "client")):
+            if lock.acquire(timeout=2.0):  # a call still in flight (a load) keeps its socket; the exit frees it
+                try:
+                    client = getattr(self, name)
+                    if client is not None:
+                        client.close()
+                    setattr(self, name, None)
+                finally:
+                    lock.release()
 
     @property
     def pid(self) -> int | None:

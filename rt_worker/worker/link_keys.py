@@ -16,9 +16,8 @@ nothing it sends reaches the worker's handler.
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import os
-import shutil
-import tempfile
 from pathlib import Path
 from typing import NamedTuple
 
@@ -38,24 +37,23 @@ class LinkKeys(NamedTuple):
 
 
 def ensure(folder: str | Path) -> LinkKeys:
-    """The keys in `folder`, made first if it does not exist (atomically: a folder half-written by a
-    process that died is never taken for a key set)."""
+    """The keys in `folder`, made first if it holds none (an empty folder, e.g. a fresh container volume, is
+    taken over and closed to 0700). Two processes making them at once are serialised by a lock on the folder."""
     folder = Path(folder)
-    if not folder.exists():
-        folder.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=".keys-", dir=folder.parent))  # mkdtemp: 0700
-        try:
-            for name in NAMES:
-                zmq.auth.create_certificates(str(tmp), name)
-            for f in tmp.iterdir():
-                f.chmod(0o600 if f.name.endswith("_secret") else 0o644)
+    folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        if not any((folder / f"{n}.key{s}").exists() for n in NAMES for s in ("", "_secret")):
+            os.chmod(folder, 0o700)
+            old = os.umask(0o077)  # the secret files are never readable by others, not even for a moment
             try:
-                os.rename(tmp, folder)
-            except OSError:  # another process made it meanwhile: theirs is the set
-                pass
-        finally:
-            if tmp.exists():
-                shutil.rmtree(tmp, ignore_errors=True)
+                for name in NAMES:
+                    zmq.auth.create_certificates(str(folder), name)
+            finally:
+                os.umask(old)
+    finally:
+        os.close(fd)
     return load(folder)
 
 
