@@ -80,7 +80,7 @@ def cmd_bench_server(args) -> int:
     if args.can_port is not None:
         can = BusConfig(can.interface, can.channel, {"port": args.can_port})
     return udp_bench.main(_addr(args.address), args.key_file or udp_bench.DEFAULT_KEY_FILE, can, _peer(args.peer),
-                          args.drop_after_ticks)
+                          args.drop_after_ticks, args.link_timeout)
 
 
 def cmd_worker_bench(args) -> int:
@@ -123,6 +123,8 @@ def add_parser(sub) -> None:
                                                           "(never taken from the network)")
     s.add_argument("--can-port", type=int, help="udp_multicast's UDP port (default python-can's)")
     s.add_argument("--drop-after-ticks", type=int, help="fault injection: stop answering after N ticks of a run")
+    s.add_argument("--link-timeout", type=float, default=0.2, help="drop a run after this many seconds without "
+                                                                   "a tick (the drives' communication-loss reaction)")
     s.set_defaults(func=cmd_bench_server)
     s = sub.add_parser("worker-bench", help="lateness of 60 s real-time FTP-75 runs (in-process and UDP bench)")
     s.add_argument("--duration", type=float, default=60.0, help="real-time seconds per run")

@@ -19,8 +19,8 @@ an answer and counted (`dropped` in the log and in every `ended`).
 The bench process is also the TCU's CAN node (the TCU emulation drives the simulated clutches, so it lives
 with the plant). A reply that misses its tick's timeout is counted lost, one that arrives later is
 discarded as late; the worker faults after max_consecutive_lost in a row. The bench side has its own link
-watchdog: no tick for LINK_TIMEOUT_S during a run and it drops the run (the drives' communication-loss
-reaction).
+watchdog: no tick for LINK_TIMEOUT_S (--link-timeout) during a run and it drops the run (the drives'
+communication-loss reaction).
 """
 
 from __future__ import annotations
@@ -61,7 +61,7 @@ SETP_MAGIC, MEAS_MAGIC = b"TILs", b"TILm"
 N_REPLY = bi.N_MEASUREMENTS + len(sim.BENCH_CHANNELS)
 TICK_SIZE = HEADER.size + 8 * bi.N_SETPOINTS + TAG_BYTES
 REPLY_SIZE = HEADER.size + 8 * N_REPLY + TAG_BYTES
-LINK_TIMEOUT_S = 0.2
+LINK_TIMEOUT_S = 0.2  # default; a loaded test host may stall a process longer (--link-timeout)
 DROP_LOG_S = 1.0  # the dropped-datagram counters go to the log at most this often (a flood is not a log flood)
 
 
@@ -230,7 +230,7 @@ class BenchServer:
     INIT_FIELDS = {"op", "session", "scenario", "duration_s"}
 
     def __init__(self, address, key: bytes, can: BusConfig, peer=None, drop_after_ticks: int | None = None,
-                 log=print):
+                 log=print, link_timeout_s: float = LINK_TIMEOUT_S):
         if can.interface == "virtual":
             raise ValueError("bench-server --can: a `virtual` bus stays inside this process, the worker's ECU "
                              "cannot reach it (use udp_multicast, or a real bus)")
@@ -238,6 +238,9 @@ class BenchServer:
         self.can = can
         self.pinned = peer
         self.drop_after_ticks = drop_after_ticks  # fault injection: stop answering after this many ticks
+        if not link_timeout_s > 0:
+            raise ValueError(f"bench-server --link-timeout must be > 0 s, not {link_timeout_s}")
+        self.link_timeout_s = link_timeout_s
         self.log = log
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(tuple(address))
@@ -376,7 +379,7 @@ class BenchServer:
         self.log(f"bench-server: listening on udp {self.address[0]}:{self.address[1]}")
         while True:
             # the link watchdog arms with the first tick: between init and start the worker may wait
-            self.sock.settimeout(LINK_TIMEOUT_S if self.run is not None and self.ticks > 0 else None)
+            self.sock.settimeout(self.link_timeout_s if self.run is not None and self.ticks > 0 else None)
             try:
                 n, peer = self.sock.recvfrom_into(self.inb)
             except TimeoutError:
@@ -389,12 +392,13 @@ class BenchServer:
                 self._control(bytes(self.inb[:n]), peer)
 
 
-def main(address, key_file, can: BusConfig, peer=None, drop_after_ticks: int | None = None) -> int:
+def main(address, key_file, can: BusConfig, peer=None, drop_after_ticks: int | None = None,
+         link_timeout_s: float = LINK_TIMEOUT_S) -> int:
     def log(m):
         print(m, file=sys.stderr, flush=True)
 
     key, made = ensure_key(key_file)
-    server = BenchServer(address, key, can, peer, drop_after_ticks, log)
+    server = BenchServer(address, key, can, peer, drop_after_ticks, log, link_timeout_s)
     if made:
         log(f"bench-server: made a new link key in {key_file} (mode 0600); the worker needs a copy of it "
             f"(til worker --bench udp --bench-key-file FILE)")

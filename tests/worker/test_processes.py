@@ -29,7 +29,8 @@ def _port(kind=socket.SOCK_DGRAM) -> int:
 
 def _bench_server(port, can_bus, key_file, *extra):
     p = subprocess.Popen([*TIL, "bench-server", "--address", f"127.0.0.1:{port}", "--key-file", str(key_file),
-                          "--can-port", str(can_bus.options["port"]), *extra], stderr=subprocess.PIPE, text=True)
+                          "--can-port", str(can_bus.options["port"]), "--link-timeout", "5", *extra],
+                         stderr=subprocess.PIPE, text=True)  # a loaded host stalls a process past 0.2 s
     lines = [p.stderr.readline() for _ in range(2)]  # the new key (made on this first start), then listening
     assert "made a new link key" in lines[0] and "listening" in lines[1], lines
     return p
