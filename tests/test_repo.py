@@ -9,6 +9,7 @@ import tomllib
 from pathlib import Path
 
 import pytest
+import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -56,3 +57,15 @@ def test_docker_compose_validates():
     services = subprocess.run([exe, "-f", str(ROOT / "docker-compose.yml"), "config", "--services"], cwd=ROOT,
                               capture_output=True, text=True, stdin=subprocess.DEVNULL, timeout=60)
     assert set(services.stdout.split()) >= {"backend", "rt_worker"}
+
+
+def test_the_worker_is_reachable_only_on_an_internal_network_and_with_the_keys():
+    """Issue 12: the worker's ports were bound to 0.0.0.0 on a network the outside could reach."""
+    compose = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
+    worker, backend = compose["services"]["rt_worker"], compose["services"]["backend"]
+    assert "ports" not in worker and "expose" not in worker
+    assert all(compose["networks"][n].get("internal") is True for n in worker["networks"])
+    assert set(worker["networks"]) <= set(backend["networks"])
+    assert "--keys" in worker["command"]
+    keys_in_worker = {v.split(":")[1] for v in worker["volumes"]}
+    assert "/keys" in keys_in_worker and backend["environment"]["TIL_WORKER_KEYS_DIR"] == "/keys"
