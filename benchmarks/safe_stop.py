@@ -7,9 +7,9 @@ and presses the e-stop the first time the model's car reaches the case's speed: 
 and FTP-75's scenario on the WLTC class 3a cycle at 100 km/h (its extra-high phase; US06-like, as the
 library has no US06). From the full 4 kHz trace after the press it prints, per case: the output dynos'
 deceleration (measured, over 10 ms windows) against estop_decel_mps2 at the wheel radius, the half-shaft
-torque against its alarm limit, the tires (kinematic slip against the slip of the road's friction peak,
-force against mu F_z, wheel modes), the model car's speed (it must not speed up), shifts and gear
-requests during the stop, the time to measured rest and the end-state text, and saves a plot per case.
+torque against its alarm limit, the tires (kinematic slip above walking pace against the slip of the road's
+friction peak, force against mu F_z, wheel modes), the model car's speed (it must not speed up), shifts and
+gear requests during the stop, the time to measured rest and the end-state text, and saves a plot per case.
 """
 
 from __future__ import annotations
@@ -112,11 +112,13 @@ def measure(run: WorkerRun, summary: dict, rows: np.ndarray, t_press: float) -> 
     mg = vp.mass_kg * vehicle.G
     fz = 0.5 * np.clip(mg * np.cos(theta) * vp.front_static_share
                        - vp.mass_kg * (acc + vehicle.G * np.sin(theta)) * vp.cg_height_m / vp.wheelbase_m, 0.0, mg)
+    # the slip ratio says little below walking pace (its floor, vehicle.SLIP_SPEED_FLOOR): there the force does
+    rolling = np.abs(a[:, CH.vehicle_speed_kmh]) >= vehicle.SLIP_SPEED_FLOOR * 3.6
     use, slip, peak = 0.0, 0.0, 1.0
     for fx, sl, mu in ((CH.tire_force_left_n, CH.wheel_slip_left, CH.mu_left),
                        (CH.tire_force_right_n, CH.wheel_slip_right, CH.mu_right)):
         use = max(use, float(np.max(np.abs(a[:, fx]) / (a[:, mu] * fz))))
-        slip = max(slip, float(np.abs(a[:, sl]).max()))
+        slip = max(slip, float(np.abs(a[rolling, sl]).max(initial=0.0)))
         peak = min(peak, _peak_slip(mp.tire, mp.tire_peaks, float(a[:, mu].min())))
     rest = cfg.rest_speed_rad_s
     moving = np.flatnonzero(np.abs(w).max(axis=0) >= rest)
@@ -135,6 +137,7 @@ def measure(run: WorkerRun, summary: dict, rows: np.ndarray, t_press: float) -> 
         "slip_mode_share": float(np.mean(a[:, [CH.tire_mode_left, CH.tire_mode_right]] == vehicle.SLIP)),
         "vehicle_kmh_max_after_press": float(a[:, CH.vehicle_speed_kmh].max()),
         "pedal_max_after_press": float(a[:, CH.pedal].max()),
+        "shifts_started_during_stop": int(np.sum((a[:-1, CH.shift_phase] == 0.0) & (a[1:, CH.shift_phase] > 0.0))),
         "gears_during_stop": sorted({int(g) for g in a[:, CH.gear]}),
         "gear_requests_during_stop": sorted({int(g) for g in a[:, CH.gear_request]}),
         "time_to_measured_rest_s": t_rest, "stop_s": float(a[-1, CH.time_s] - t_press),
@@ -195,15 +198,18 @@ def main(argv=None) -> int:
         print(json.dumps(results, indent=1))
         return 0
     print("| case | car at e-stop | dyno decel max (limit) | half-shaft max (limit) | tire slip max (peak) / "
-          "force use max | saturated | car max after | gears / requests | to measured rest | end state |")
+          "force use max | saturated | car max after | gears / requests (shifts begun) | to measured rest | "
+          "end state |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for name, m in results.items():
         print(f"| {name} | {m['vehicle_kmh_at_press']:.1f} km/h | {m['decel_max_rad_s2']:.1f} rad/s² = "
               f"{m['decel_max_mps2']:.2f} m/s² ({m['decel_limit_rad_s2']:.1f} = {m['decel_limit_mps2']:.1f}) | "
               f"{m['halfshaft_max_nm']:.0f} N m ({m['halfshaft_limit_nm']:.0f}) | {m['tire_slip_max']:.3f} "
-              f"({m['tire_peak_slip']:.3f}) / {m['tire_force_use_max']:.2f} | {'yes' if m['tire_saturated'] else 'no'} | "
+              f"({m['tire_peak_slip']:.3f}) / {m['tire_force_use_max']:.2f} | "
+              f"{'yes' if m['tire_saturated'] else 'no'} | "
               f"{m['vehicle_kmh_max_after_press']:.1f} km/h | {m['gears_during_stop']} / "
-              f"{m['gear_requests_during_stop']} | {m['time_to_measured_rest_s']:.2f} s | "
+              f"{m['gear_requests_during_stop']} ({m['shifts_started_during_stop']}) | "
+              f"{m['time_to_measured_rest_s']:.2f} s | "
               f"{m['end_state']}: {m['end_text']} |")
     return 0
 

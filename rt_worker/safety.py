@@ -232,10 +232,9 @@ def model_decel_mps2(sp, st):
 
 
 @njit(cache=True, inline="always")
-def all_finite(a, skip):
-    """True if every element of the 1-D array a but index `skip` (-1: none) is finite."""
+def all_finite(a):
     for i in range(a.shape[0]):
-        if i != skip and not np.isfinite(a[i]):
+        if not np.isfinite(a[i]):
             return False
     return True
 
@@ -370,6 +369,19 @@ def settle(sp, st, setp, meas):
         s[S_REST_TICKS] = 0.0
     if s[S_REST_TICKS] >= sp.rest_ticks:
         s[S_DONE] = 1.0
+
+
+def ramp_time_s(sp: SafetyParams, st: SafetyState, meas: np.ndarray) -> float:
+    """The least time the running stop's output dynos need to rest from their measured speeds [s]."""
+    w = max(abs(meas[bi.M_OUT_SPEED_L]), abs(meas[bi.M_OUT_SPEED_R]))
+    if not np.isfinite(w):
+        w = max(-sp.speed_lo_rad_s, sp.speed_hi_rad_s)
+    return w / (sp.estop_decel_rad_s2 if int(st.s[S_REASON]) in FAST else sp.stop_decel_rad_s2)
+
+
+def longest_ramp_s(sp: SafetyParams) -> float:
+    """The longest any stop's ramp can take: from the edge of the setpoint range, controlled [s]."""
+    return max(-sp.speed_lo_rad_s, sp.speed_hi_rad_s) / sp.stop_decel_rad_s2
 
 
 def setpoints_at_rest(sp: SafetyParams, st: SafetyState, setp: np.ndarray) -> bool:

@@ -162,7 +162,7 @@ def model_half(mp, ms, prog, sp, st, tick, b):
     signals (in its stop mode while a safe stop runs); a non-finite value starts the fast stop; a running
     safe stop overrides the setpoints; every setpoint is bounded before it leaves."""
     side.step(mp, ms, prog, tick * DT, b.meas, b.ecu_rx, b.setp, b.ecu_tx, DT, safety.model_decel_mps2(sp, st))
-    safety.guard(st, side.finite(ms) and safety.all_finite(b.setp, -1) and safety.all_finite(b.ecu_tx, -1))
+    safety.guard(st, side.finite(ms) and safety.all_finite(b.setp) and safety.all_finite(b.ecu_tx))
     safety.override(sp, st, b.setp, b.meas, DT)
     safety.bound(sp, st, b.setp, b.meas, DT)
     safety.zero_nonfinite(b.ecu_tx)
@@ -174,8 +174,8 @@ def finish_half(ms, sp, st, b, tick, row):
     channels, the summary accumulators, the non-finite guard on what came back, the limit check, and
     during a stop whether the measurements say it is at rest."""
     record_model(row, (tick + 1) * DT, ms, b)
-    accumulate(b.acc, row, DT)
-    safety.guard(st, safety.all_finite(b.meas, -1) and safety.all_finite(row, CH.schedule_speed_kmh))
+    accumulate(b.acc, row, DT)  # it has looked at every trace channel for non-finite values (A_NONFINITE latches)
+    safety.guard(st, b.acc[A_NONFINITE] == 0.0 and safety.all_finite(b.meas))
     safety.check(sp, st, row, tick)
     safety.settle(sp, st, b.setp, b.meas)
 

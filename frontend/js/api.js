@@ -74,11 +74,12 @@ export async function api(path, { method = "GET", json, form, signal } = {}) {
   return data;
 }
 
-// A GET link that works without headers (downloads, the rerun viewer): GET routes accept ?token=.
-export function tokenUrl(path, absolute = false) {
-  const sep = path.includes("?") ? "&" : "?";
-  const url = `${path}${sep}token=${encodeURIComponent(getToken() || "")}`;
-  return absolute ? new URL(url, location.origin).href : url;
+// A link to one of a run's files that works without a header (a download, the rerun viewer): it carries a
+// ticket the backend signs for that file (and a CSV's rate and channels), good for a few minutes, never the
+// token (URLs end up in browser and shell history). {kind, rate_hz, channels} as POST /api/runs/{id}/tickets.
+export async function ticketUrl(runId, ticket, absolute = false) {
+  const t = await api(`/runs/${encodeURIComponent(runId)}/tickets`, { method: "POST", json: ticket });
+  return absolute ? new URL(t.url, location.origin).href : t.url;
 }
 
 // Field errors of a 422 as {path: "profile.pedal", index, msg}, `path` relative to the given prefix of the

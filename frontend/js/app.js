@@ -4,7 +4,7 @@
 import { api, getToken, setToken, setUnauthorizedHandler } from "./api.js";
 import { $, $$, ACTIVE_STATES, clearMsg, showError, STATE_CLASS } from "./dom.js";
 import { LiveSocket } from "./live-socket.js";
-import { addAlarm, applyRole, emit, on, setRun, state } from "./store.js";
+import { addAlarm, applyRole, emit, on, restOf, setEstop, setRun, state } from "./store.js";
 import * as calibration from "./views/calibration.js";
 import * as cycles from "./views/cycles.js";
 import * as live from "./views/live.js";
@@ -34,6 +34,7 @@ async function estop(source) {
   banner("bad", `E-STOP sent (${source}) at ${at}…`);
   try {
     const r = await api("/estop", { method: "POST" });
+    if (r.latched) pollHealth(); // the latch's who and when
     if (r.effective) {
       banner("bad", `E-STOP (${source}) at ${at}: run ${r.run} is brought to a fast safe stop. Watch the state.`);
     } else {
@@ -58,6 +59,27 @@ function banner(kind, text) {
   b.append(close);
 }
 window.__til.banner = banner;
+
+// ------------------------------------------------------------------------------------------ e-stop latch
+function renderLatch(e) {
+  const box = $("#estop-latch");
+  box.hidden = !e.latched;
+  if (!e.latched) return;
+  const when = e.at ? new Date(e.at).toLocaleString() : "";
+  $("#estop-latch-text").textContent = `E-STOP LATCHED${e.by ? ` by ${e.by}` : ""}${when ? ` at ${when}` : ""}` +
+    `${e.reason ? ` (${e.reason})` : ""}: no run can start until it is reset.`;
+}
+
+async function resetEstop() {
+  const msg = $("#estop-latch-msg");
+  msg.textContent = "resetting…";
+  try {
+    setEstop(await api("/estop/reset", { method: "POST" }));
+    msg.textContent = "";
+  } catch (e) {
+    msg.textContent = `Reset refused: ${e.text || e.message}`;
+  }
+}
 
 // ------------------------------------------------------------------------------------------ header
 function renderRun(run) {
@@ -89,6 +111,7 @@ function renderLink({ status, detail }) {
 async function pollHealth() {
   try {
     const h = await api("/health");
+    setEstop(h.estop ?? { latched: h.estop_latched === true }); // a backend without the latch: not latched
     const w = $("#worker-badge");
     w.className = `badge ${h.worker.connected ? "link-open" : "link-lost"}`;
     w.textContent = h.worker.connected ? "worker: ok" : `WORKER LOST: ${h.worker.lost_reason || "not connected"}`;
@@ -114,7 +137,8 @@ async function refreshRun(id) {
 // A run from REST: its state, and its alarms (while active: live.alarms; once ended: the summary's trips),
 // so a page opened after a fault still shows it.
 function adoptRun(r) {
-  setRun({ id: r.id, state: r.state, reason: r.reason, scenario: r.scenario_name, clock: r.clock });
+  setRun({ id: r.id, state: r.state, reason: r.reason, scenario: r.scenario_name, clock: r.clock,
+    atRest: ACTIVE_STATES.has(r.state) ? undefined : restOf(r) });
   const seen = (a) => state.alarms.some((x) => x.channel === a.channel && x.level === a.level);
   for (const a of r.live?.alarms || []) if (!seen(a)) addAlarm(a);
   for (const t of r.summary?.safety?.trips || []) if (typeof t === "object" && !seen(t)) addAlarm({ ...t });
@@ -125,10 +149,16 @@ function onMessage(msg) {
   switch (msg.type) {
     case "run": {
       const known = state.run?.id === msg.id && state.run.scenario;
-      setRun({ id: msg.id, state: msg.state, reason: msg.reason || "", ...(msg.scenario ? { scenario: msg.scenario } : {}) });
-      if (!known && !msg.scenario) refreshRun(msg.id); // the replayed latest state names no scenario or clock
+      const ended = !ACTIVE_STATES.has(msg.state);
+      // an ended run's rest comes from its summary (REST), so until then it is not known
+      setRun({ id: msg.id, state: msg.state, reason: msg.reason || "", ...(msg.scenario ? { scenario: msg.scenario } : {}),
+        ...(ended && state.run?.state !== msg.state ? { atRest: undefined } : {}) });
+      if ((!known && !msg.scenario) || (ended && state.run.atRest === undefined)) refreshRun(msg.id);
       break;
     }
+    case "estop":
+      setEstop(msg);
+      break;
     case "alarm":
       addAlarm(msg);
       break;
@@ -225,7 +255,9 @@ function boot() {
   on("run", renderRun);
   on("alarms", renderAlarms);
   on("link", renderLink);
+  on("estop", renderLatch);
   $("#estop").addEventListener("click", () => estop("button"));
+  $("#estop-reset").addEventListener("click", resetEstop);
   window.addEventListener("keydown", (e) => {
     if (e.key === ESTOP_KEY && !e.repeat) {
       e.preventDefault();

@@ -13,6 +13,7 @@ export const state = {
   link: { status: "closed", detail: "" },
   timing: null, // the latest timing broadcast
   signals: new Map(), // name -> {name, unit, topic, description}
+  estop: { latched: false, by: null, at: null, reason: null }, // the backend's e-stop latch
 };
 
 export function on(topic, fn) {
@@ -43,6 +44,28 @@ export function setRun(run) {
   }
   state.run = { ...(prev && prev.id === run.id ? prev : {}), ...run };
   emit("run", state.run);
+}
+
+// The latch from any source (GET /api/health, the live "estop" message, the press's answer); a missing field
+// reads as not latched. A new latching (a new `at`) is also an alarm of the run, so the Alarms card keeps it.
+export function setEstop(e) {
+  const next = { latched: e?.latched === true, by: e?.by ?? null, at: e?.at ?? null, reason: e?.reason ?? null };
+  const prev = state.estop;
+  state.estop = next;
+  if (next.latched && !state.alarms.some((a) => a.kind === "estop" && a.at === next.at)) {
+    const when = next.at ? new Date(next.at).toLocaleTimeString() : "";
+    addAlarm({ level: "shutdown", kind: "estop", at: next.at,
+      text: `E-STOP${next.by ? ` by ${next.by}` : ""}${when ? ` at ${when}` : ""}${next.reason ? ` (${next.reason})` : ""}` });
+  }
+  if (prev.latched !== next.latched || prev.at !== next.at) emit("estop", next);
+}
+
+// Whether an ended run is at rest, as its summary says (safety.at_rest, measured by the worker): never from
+// the reason text. A run that never started moved nothing; one that started and has no summary is unknown.
+export function restOf(r) {
+  const sf = r.summary?.teardown?.safety || r.summary?.safety;
+  if (typeof sf?.at_rest === "boolean") return sf.at_rest;
+  return r.started_at == null;
 }
 
 export function addAlarm(alarm) {

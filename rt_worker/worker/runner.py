@@ -47,7 +47,7 @@ END_STATE = {safety.R_END: "finished", safety.R_STOP: "finished", safety.R_ESTOP
              safety.R_FAULT: "faulted", safety.R_NONFINITE: "aborted"}
 BLOCK_TICKS = 100          # trace rows per published block (25 ms at 4 kHz)
 TIMING_EVENT_TICKS = 4000  # the lateness histogram's figures go out live once a second
-TEARDOWN_LIMIT_S = 30.0    # a safe stop that has not reached rest by then is a fault
+TEARDOWN_LIMIT_S = 30.0    # a safe stop not at rest this long after its bound could have got there is a fault
 BATCH_SEND_WAIT_S = 5.0    # batch clock: how long a block waits for the receiver before it is dropped
 SET_RANGES = {"grade_pct": (-40.0, 40.0), "mu_left": (0.01, 1.5), "mu_right": (0.01, 1.5)}  # as the schedules
 
@@ -94,7 +94,7 @@ class WorkerRun:
                              "(use udp_multicast, or a real bus)")
         self.can_config = can
         # room for the teardown's rows after the scenario (the published blocks carry them in any case)
-        extra = int(TEARDOWN_LIMIT_S / (self.s.decim * sim.DT)) + 1
+        extra = int((TEARDOWN_LIMIT_S + safety.longest_ramp_s(self.s.safety)) / (self.s.decim * sim.DT)) + 1
         self.s.trace = np.zeros((self.s.trace.shape[0] + extra, N_CHANNELS))
         self.ecu = CanNode("ECU", self.can_config)
         self.tcu = None
@@ -113,6 +113,7 @@ class WorkerRun:
         self.lateness = Lateness()
         self._reported: set[int] = set()
         self.fault: str | None = None
+        self._stop_tick = 0
         self.setup_notes: list[str] = []
         self.wall_s = 0.0
         # the summary as `til sim` gives it, taken at the scenario's end, before the closing safe stop
@@ -224,13 +225,13 @@ class WorkerRun:
 
     def _emergency_teardown(self) -> None:
         """After an error in the loop: a fast stop, ticked with the bare minimum (model half and bench, no
-        commands, CAN or publishing) until the measurements are at rest, at most TEARDOWN_LIMIT_S."""
+        commands, CAN or publishing) until the measurements are at rest, at most _teardown_ticks()."""
         s = self.s
         st = s.safety_state
         safety.begin(st, safety.R_FAULT)  # (a stop not yet running starts from the measured speeds)
         st.s[safety.S_REASON] = safety.R_FAULT
         try:
-            for _ in range(int(TEARDOWN_LIMIT_S / sim.DT)):
+            for _ in range(self._teardown_ticks()):
                 tick = s.tick
                 ticks.tick_model(s.params.model, s.ms, s.prog, s.safety, st, tick, s.buf)
                 k = tick % BLOCK_TICKS
@@ -329,10 +330,17 @@ class WorkerRun:
         ss = self.s.safety_state.s
         if ss[safety.S_ACTIVE] != 0.0 and self.sm.state == "running":
             self.sm.to("stopping", safety.REASONS[int(ss[safety.S_REASON])], tick * sim.DT)
-            limit_ticks = tick + int(TEARDOWN_LIMIT_S / sim.DT)
+            self._stop_tick = tick
+            limit_ticks = tick + self._teardown_ticks()
         if ss[safety.S_DONE] == 0.0 and tick >= limit_ticks:
-            raise RuntimeError(f"safe stop did not reach rest within {TEARDOWN_LIMIT_S} s")
+            raise RuntimeError(f"safe stop did not reach rest within {(tick - self._stop_tick) * sim.DT:.1f} s")
         return limit_ticks
+
+    def _teardown_ticks(self) -> int:
+        """How long the stop beginning now may take: what its deceleration bound needs from the measured speeds
+        (38 s from 240 rad/s in a controlled stop), plus TEARDOWN_LIMIT_S."""
+        s = self.s
+        return int((TEARDOWN_LIMIT_S + safety.ramp_time_s(s.safety, s.safety_state, s.buf.meas)) / sim.DT)
 
     def _loop_blocks(self, poll, heartbeat) -> None:
         """The batch clock with the in-process bench: sim.run_ticks a block at a time (see the docstring)."""

@@ -3,6 +3,7 @@ manage tokens, tokens are stored hashed, the first admin token is written 0600."
 
 from __future__ import annotations
 
+import json
 import os
 import sqlite3
 import stat
@@ -110,3 +111,31 @@ def test_websocket_needs_a_token(backend):
         asyncio.run(go(backend.ws_url))
     with pytest.raises(websockets.exceptions.WebSocketException):
         asyncio.run(go(backend.ws_url + "?token=til_wrong"))
+
+
+def test_revoking_a_token_closes_its_live_websockets_with_4401(backend):
+    import asyncio
+
+    import websockets
+
+    admin = backend.client()
+    made = admin.post("/api/tokens", json={"name": "ws-watcher", "role": "viewer"}).json()
+    other = backend.token("viewer", "ws-bystander")
+
+    async def go():
+        async with websockets.connect(f"{backend.ws_url}?token={made['token']}") as ws, \
+                websockets.connect(f"{backend.ws_url}?token={other}") as bystander:
+            for w in (ws, bystander):
+                await w.send(json.dumps({"type": "subscribe", "channels": ["gear"], "points_per_s": 1}))
+            while json.loads(await ws.recv())["type"] != "subscribed":
+                pass
+            r = await asyncio.to_thread(admin.delete, f"/api/tokens/{made['id']}")
+            assert r.status_code == 200, r.text
+            with pytest.raises(websockets.exceptions.ConnectionClosed) as closed:
+                while True:  # a generous bound for a loaded machine: "promptly" is a 4401 at all, not a time
+                    await asyncio.wait_for(ws.recv(), timeout=30)
+            assert bystander.close_code is None  # another token's session goes on
+            return closed.value.rcvd
+
+    rcvd = asyncio.run(go())
+    assert rcvd is not None and rcvd.code == 4401 and "revoked" in rcvd.reason

@@ -184,15 +184,12 @@ def test_nonfinite_words_inside_strings_are_text(c):
     ("get", "/api/schedules/100000000000000000000"),
     ("put", "/api/scenarios/100000000000000000000"),
     ("delete", "/api/tokens/100000000000000000000"),
-    ("get", "/api/scenarios/100000000000000000000"),
-    ("get", "/api/runs/x/csv?rate_hz=nan"),
-    ("get", "/api/runs/x/csv?rate_hz=1e400"),
 ])
-def test_huge_or_nonfinite_query_and_path_numbers_are_422(c, method, path):
+def test_huge_query_and_path_numbers_are_422(c, method, path):
     kw = {"json": {"name": "v", "body": {}}} if method == "put" else {}
     r = getattr(c, method)(path, **kw)
-    assert r.status_code in (404, 422), r.text  # a scenario reference is a name too: no such one is a 404
-    assert r.status_code == 422 or "no scenario" in r.text
+    assert r.status_code == 422, r.text
+    assert "less than or equal" in r.text or "valid integer" in r.text
 
 
 def test_a_cycle_longer_than_the_duration_cap_is_refused(c):

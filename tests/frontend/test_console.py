@@ -116,6 +116,13 @@ def start_from_page(c: Console, duration_s: float, clock: str = "realtime") -> s
     return run_id
 
 
+def reset_latch(backend) -> None:
+    """Tests share one backend: an e-stop a test pressed must not block the next test's runs."""
+    api = backend.client()
+    if api.get("/api/health").json().get("estop_latched"):
+        assert api.post("/api/estop/reset").status_code == 200
+
+
 def test_live_run_start_charts_move_and_stop(console, backend):
     c = console("operator")
     page = c.page
@@ -158,12 +165,88 @@ def test_estop_by_click_and_by_key_reach_the_safe_state(console, backend):
         expect(page.locator("#live-reason")).to_contain_text("e-stop")
         expect(page.locator("#run-badge")).to_contain_text("aborted")
         expect(page.locator("#banner")).to_contain_text("E-STOP")
+        expect(page.locator('#alarm-list li[data-kind="estop"]')).to_contain_text("E-STOP by op-anna")
         run = backend.wait_run(run_id)
         assert run["state"] == "aborted" and "e-stop" in run["reason"], (how, run["reason"])
         actions = backend.client().get(f"/api/runs/{run_id}/actions").json()
         assert any(a["action"] == "estop" and a["user"] == "op-anna" for a in actions)
+        at_rest = (run["summary"] or {}).get("safety", {}).get("at_rest")
+        # "at rest" only as the summary says it, whatever the reason text says
+        expect(page.locator("#live-rest")).to_have_text("at rest (measured)" if at_rest else "NOT confirmed at rest")
         if how == "click":
             c.shot("estop")
+        expect(page.locator("#estop-latch")).to_be_visible()
+        expect(page.locator("#run-start")).to_be_disabled()
+        page.click("#estop-reset")
+        expect(page.locator("#estop-latch")).to_be_hidden()
+        if not at_rest:
+            page.click("#run-ack")
+
+
+def test_latched_estop_banner_on_every_view_reset_by_an_operator_and_start_disabled(console, backend):
+    """The latch as the backend reports it (GET /api/health estop, the live "estop" message): a banner on every
+    view, the e-stop in the Alarms card, no start while it holds; a viewer sees it without a Reset button."""
+    c = console("operator")
+    page = c.page
+    expect(page.locator("#run-start")).to_be_enabled(timeout=STATE_TIMEOUT_MS)
+    expect(page.locator("#estop-latch")).to_be_hidden()
+    page.click("#estop")  # nothing runs: the press latches all the same
+    latch = page.locator("#estop-latch")
+    expect(latch).to_be_visible()
+    expect(latch).to_contain_text("E-STOP LATCHED by op-anna")
+    expect(page.locator("#run-start")).to_be_disabled()
+    expect(page.locator("#run-why")).to_contain_text("latched")
+    expect(page.locator('#alarm-list li[data-kind="estop"]')).to_contain_text("E-STOP by op-anna")
+    expect(page.locator("#alarm-badge")).to_contain_text("SHUTDOWN")
+    health = backend.client(None).get("/api/health").json()
+    assert health["estop_latched"] is True and health["estop"]["by"] == "op-anna"
+    assert backend.client().post("/api/runs", json={"scenario": "ftp75", "duration_s": 1}).status_code == 409
+    for view in ("scenarios", "runs", "calibration"):
+        c.go(view)
+        expect(latch).to_be_visible()
+    c.shot("estop-latched")
+    viewer = console("viewer", "runs")  # opened after the press: the latch comes from /api/health
+    expect(viewer.page.locator("#estop-latch")).to_be_visible()
+    expect(viewer.page.locator("#estop-latch")).to_contain_text("op-anna")
+    assert viewer.page.locator("#estop-reset").count() == 0  # a viewer may press the E-stop, not reset it
+    c.go("live")
+    page.click("#estop-reset")
+    expect(latch).to_be_hidden()
+    expect(viewer.page.locator("#estop-latch")).to_be_hidden()  # the reset reaches every page (live message)
+    expect(page.locator("#run-start")).to_be_enabled()
+    assert backend.client(None).get("/api/health").json()["estop_latched"] is False
+
+
+def test_start_waits_for_the_last_run_at_rest_as_its_summary_says(console):
+    """Against the contract (page.route): the state line and "Load and start" follow the summary's
+    safety.at_rest, not the reason text (which says "at rest" here although the summary does not)."""
+    run = {"id": "r-rest", "scenario_name": "ftp75", "clock": "realtime", "duration_s": 30.0, "state": "aborted",
+           "reason": "e-stop; at rest", "started_by": "op-anna", "stopped_by": "op-anna",
+           "created_at": "2026-01-01T00:00:00Z", "started_at": "2026-01-01T00:00:01Z",
+           "ended_at": "2026-01-01T00:00:20Z", "parameter_set_sha256": "0" * 64, "live": None, "downloads": {},
+           "scenario": {"cycle": "ftp75"}, "summary": {"safety": {"at_rest": False, "safe_stop": "fast", "trips": []}}}
+
+    def runs(route):
+        path = route.request.url.split("/api", 1)[1].split("?")[0]
+        body = [run] if path == "/runs" else run
+        return route.fulfill(status=200, content_type="application/json", body=json.dumps(body))
+
+    c = console("operator")
+    page = c.page
+    page.route(re.compile(r".*/api/runs(/r-rest)?(\?.*)?$"), runs)
+    # the live link stays open but silent: the real backend's latest run state would replace the routed run
+    page.route_web_socket(re.compile(r".*/api/live.*"), lambda ws: None)
+    page.reload()  # logs in again from the tab's token
+    expect(page.locator("#live-run-id")).to_have_text("r-rest")
+    expect(page.locator("#live-rest")).to_have_text("NOT confirmed at rest")
+    expect(page.locator("#run-start")).to_be_disabled()
+    expect(page.locator("#run-why")).to_contain_text("not measured at rest")
+    page.click("#run-ack")  # the operator checked the cell
+    expect(page.locator("#run-start")).to_be_enabled()
+    run["summary"]["safety"]["at_rest"] = True
+    page.reload()
+    expect(page.locator("#live-rest")).to_have_text("at rest (measured)", timeout=STATE_TIMEOUT_MS)
+    expect(page.locator("#run-start")).to_be_enabled()
 
 
 def test_alarms_are_shown_with_their_levels(console, backend):
@@ -264,7 +347,7 @@ def test_schedule_editor_plots_before_saving(console):
     c.shot("schedules")
 
 
-def test_finished_run_in_the_archive_with_summary_and_downloads(console, backend):
+def test_finished_run_in_the_archive_with_summary_and_downloads(console, backend, tokens):
     api = backend.client()
     r = api.post("/api/runs", json={"scenario": "ftp75", "clock": "batch", "duration_s": 20})
     assert r.status_code == 201, r.text
@@ -282,16 +365,22 @@ def test_finished_run_in_the_archive_with_summary_and_downloads(console, backend
     links = page.locator("#rn-downloads a")
     expect(links).to_have_count(4)
     kinds = set()
-    with httpx.Client(base_url=backend.url, timeout=120) as plain:  # no header: the link's ?token= must do
-        for i in range(4):
-            href = links.nth(i).get_attribute("href")
-            kinds.add(links.nth(i).get_attribute("data-kind"))
-            resp = plain.get(href)
-            assert resp.status_code == 200, (href, resp.text[:200])
-            assert len(resp.content) > 100
+    for i in range(4):  # the browser's own downloads, of links with a ticket made on the click
+        with page.expect_download(timeout=120_000) as got:
+            links.nth(i).click()
+        kinds.add(links.nth(i).get_attribute("data-kind"))
+        url = got.value.url
+        assert "ticket=" in url and "token=" not in url and tokens["viewer"] not in url, url
+        assert got.value.failure() is None and Path(got.value.path()).stat().st_size > 100
+        assert got.value.suggested_filename == f"{run_id}.{links.nth(i).get_attribute('data-kind')}"
     assert kinds == {"mcap", "rrd", "mf4", "csv"}
+    rerun_link = re.compile(rf"^rerun {re.escape(backend.url)}/api/runs/{run_id}/rrd\?ticket=")
+    expect(page.locator("#rn-rerun")).to_have_value(rerun_link)
     cmd = page.locator("#rn-rerun").input_value()
-    assert cmd.startswith(f"rerun {backend.url}/api/runs/{run_id}/rrd?token=")
+    with httpx.Client(timeout=120) as plain:  # what rerun does with the link: a GET without any header
+        resp = plain.get(cmd.removeprefix("rerun "))
+        assert resp.status_code == 200
+        assert resp.content == (Path(backend.settings.runs_dir) / run_id / "run.rrd").read_bytes()
     page.wait_for_function("() => Number(document.querySelector('#rn-plot')?.dataset.points) > 100", timeout=60_000)
     expect(page.locator("#rn-plot canvas")).to_have_count(1)
     c.shot("runs")
@@ -301,7 +390,7 @@ def test_finished_run_in_the_archive_with_summary_and_downloads(console, backend
     expect(row).to_have_count(1)
 
 
-def test_viewer_is_not_offered_start_or_edit_controls(console):
+def test_viewer_is_not_offered_start_or_edit_controls(console, backend):
     c = console("viewer")
     page = c.page
     expect(page.locator("#who")).to_contain_text("viewer")
@@ -317,8 +406,12 @@ def test_viewer_is_not_offered_start_or_edit_controls(console):
     for sel in ("#sc-save", "#sc-validate", "#sc-copy", "#sc-delete", "#sc-apply-json"):
         assert page.locator(sel).count() == 0, f"{sel} is offered to a viewer"
     expect(page.locator("#estop")).to_be_visible()
-    page.click("#estop")  # a viewer may press it: with no run it is answered, not refused
-    expect(page.locator("#banner")).to_contain_text("no run in progress")
+    page.click("#estop")  # a viewer may press it: with no run it is answered (and latches), not refused
+    expect(page.locator("#banner")).to_contain_text("E-stop")
+    expect(page.locator("#estop-latch")).to_be_visible()
+    assert page.locator("#estop-reset").count() == 0
+    reset_latch(backend)
+    expect(page.locator("#estop-latch")).to_be_hidden()
     page.click("#logout")
     expect(page.locator("#login")).to_be_visible()
     assert page.evaluate("() => sessionStorage.getItem('til.token')") is None
@@ -369,10 +462,11 @@ def scratch_param_set():
         shutil.rmtree(PARAMS_DIR / name, ignore_errors=True)
 
 
-def test_calibration_from_the_page_runs_applies_and_cancels(console, scratch_param_set):
-    c = console("operator", "calibration")
+def test_calibration_from_the_page_runs_applies_and_cancels(console, backend, scratch_param_set):
+    c = console("admin", "calibration")  # apply is the admin's (an operator is not offered it, below)
     page = c.page
     table = PARAMS_DIR / scratch_param_set / "torque_cut.json"
+    overlay = backend.settings.data_dir / "params" / scratch_param_set / "torque_cut.json"
     before = table.read_bytes()
     page.select_option("#cal-paramset", scratch_param_set)
     page.select_option("#cal-search", "reduced")
@@ -388,18 +482,23 @@ def test_calibration_from_the_page_runs_applies_and_cancels(console, scratch_par
     expect(page.locator("#cal-cases tbody tr")).to_have_count(1)
     expect(page.locator("#cal-cases")).to_contain_text("1-2")
     expect(page.locator("#cal-plot canvas")).to_have_count(1)
-    assert table.read_bytes() == before  # nothing written before Apply
+    assert not overlay.exists()  # nothing written before Apply
+    operator = console("operator", "calibration")
+    operator.page.locator("#cal-table tbody tr").first.click()
+    expect(operator.page.locator("#cal-state")).to_have_text("finished")
+    assert operator.page.locator("#cal-apply").count() == 0
+    expect(operator.page.locator("#cal-detail")).to_contain_text("An admin applies")
     page.click("#cal-apply")
     page.click("#cal-apply")
     expect(page.locator("#cal-applied")).to_be_visible()
-    assert table.read_bytes() != before
+    assert table.read_bytes() == before and b"_provenance" in overlay.read_bytes()  # data, not the source tree
     c.shot("calibration")
-    applied = table.read_bytes()
+    applied = overlay.read_bytes()
     page.click("#cal-start")  # a second one, cancelled from the page: nothing changes
     page.click("#cal-cancel")
     expect(page.locator("#cal-state")).to_have_text("cancelled", timeout=120_000)
     expect(page.locator("#cal-apply")).to_be_disabled()
-    assert table.read_bytes() == applied
+    assert overlay.read_bytes() == applied and table.read_bytes() == before
 
 
 def test_calibration_view_to_the_contract(console):
@@ -425,7 +524,7 @@ def test_calibration_view_to_the_contract(console):
         body = [job] if path == "/calibrations" else job
         return route.fulfill(status=200, content_type="application/json", body=json.dumps(body))
 
-    c = console("operator", "live")
+    c = console("admin", "live")
     page = c.page
     page.route(re.compile(r".*/api/calibrations.*"), handle)
     c.go("calibration")

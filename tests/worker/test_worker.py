@@ -114,7 +114,7 @@ def test_alarm_ramps_the_torque_down_and_aborts():
     assert np.all(np.diff(torque) >= -ramp * np.diff(after["time_s"]) * 1.001 - 1e-9)  # never faster than the ramp
     assert torque[-1] == 0.0 and after["output_dyno_speed_left_rad_s"][-1] < 0.5
     decel = -np.diff(after["output_dyno_speed_left_rad_s"]) / np.diff(after["time_s"])
-    assert decel.max() < 1.2 * run.s.safety_config.decel_rad_s2  # bounded deceleration
+    assert decel.max() < 1.2 * run.s.safety.stop_decel_rad_s2  # bounded deceleration
 
 
 def test_shutdown_cuts_the_torque_at_once():

@@ -141,12 +141,14 @@ function render(box, c) {
     (c.applied ? ` · applied by ${c.applied_by || "—"} ${fmtTime(c.applied_at)}` : "")),
   ...(c.error ? [el("div", { class: "msg msg-error", id: "cal-error" }, `error: ${c.error}`)] : []), msg);
   if (can("operator")) {
-    const apply = el("button", { type: "button", class: "primary", id: "cal-apply", disabled: c.state !== "finished" || c.applied || null,
+    // applying makes the table what the ECU reads: the admin's decision (an overlay in DATA, not the source tree)
+    const apply = can("admin") ? el("button", { type: "button", class: "primary", id: "cal-apply", disabled: c.state !== "finished" || c.applied || null,
       title: c.state !== "finished" ? "available once the calibration has finished" : c.applied ? "already applied"
-        : "write the calibrated table to the parameter set: the next runs use it",
+        : "make the calibrated table the one the ECU reads (DATA/params/<set>/torque_cut.json): the next runs use it",
       onclick: (e) => { if (armed(e.currentTarget, "Click again to apply (the next runs use it)")) post(c, "apply", msg, "Applied."); } },
-    c.applied ? "Applied" : "Apply");
-    const buttons = el("div", { class: "buttons" }, apply);
+    c.applied ? "Applied" : "Apply") : null;
+    const buttons = el("div", { class: "buttons" }, apply,
+      apply ? null : el("span", { class: "note" }, "An admin applies a finished calibration."));
     if (ACTIVE.has(c.state)) {
       buttons.append(el("button", { type: "button", class: "warn", id: "cal-cancel", onclick: () => post(c, "cancel", msg, "Cancel requested.") }, "Cancel"));
     }

@@ -23,6 +23,7 @@ export function init(ctx) {
   $("#chart-reset").addEventListener("click", () => charts.reset());
   if (can("operator")) initControls();
   on("run", onRun);
+  on("estop", updateButtons);
   on("alarms", renderAlarms);
   on("timing", renderTiming);
   on("event", (ev) => logEvent(ev.action ? `${ev.action}${ev.user ? ` by ${ev.user}` : ""}` : ev.type,
@@ -43,6 +44,10 @@ export function onFrame(f, sub) { charts?.onFrame(f, sub); }
 function initControls() { // the scenario list is read by show(), each time the view is shown
   $("#run-start").addEventListener("click", startRun);
   $("#run-stop").addEventListener("click", stopRun);
+  $("#run-ack").addEventListener("click", () => {
+    if (state.run) state.run.restAck = true; // for this run only: the next one is judged by its own summary
+    updateButtons();
+  });
   for (const form of document.querySelectorAll("#values-card .setval")) {
     form.addEventListener("submit", (e) => { e.preventDefault(); setValue(form); });
   }
@@ -123,10 +128,31 @@ async function setValue(form) {
   }
 }
 
+// Why "Load and start" is not offered now, or null: a latched e-stop, an active run, or a last run that is
+// not at rest (the backend refuses the first two anyway; the third is the operator's to check).
+function startBlocked() {
+  if (state.estop.latched) return "The E-stop is latched: reset it (the red bar at the top) before a run can start.";
+  const run = state.run;
+  if (!run) return null;
+  if (ACTIVE_STATES.has(run.state)) return `Run ${run.id} is ${run.state}.`;
+  if (run.atRest === undefined) return `Checking that the last run (${run.id}) ended at rest…`;
+  if (run.atRest === false && !run.restAck) {
+    return `The last run (${run.id}) was not measured at rest: check the cell before the next run.`;
+  }
+  return null;
+}
+
 function updateButtons() {
   const active = !!state.run && ACTIVE_STATES.has(state.run.state);
   const start = $("#run-start");
-  if (start) start.disabled = active;
+  const why = startBlocked();
+  if (start) {
+    start.disabled = why != null;
+    start.title = why || "";
+    $("#run-why").hidden = why == null;
+    $("#run-why").textContent = why || "";
+    $("#run-ack").hidden = !(state.run && !active && state.run.atRest === false && !state.run.restAck);
+  }
   const stop = $("#run-stop");
   if (stop) stop.disabled = !active || state.run.state === "stopping";
   const running = !!state.run && (state.run.state === "running" || state.run.state === "ready");
@@ -140,6 +166,11 @@ async function onRun(run) {
   big.className = `big-state ${STATE_CLASS[run.state] || "st-idle"}`;
   big.dataset.state = run.state;
   $("#live-reason").textContent = run.reason || "";
+  const rest = $("#live-rest"); // from the summary's safety.at_rest only (store.js restOf), never the reason text
+  rest.textContent = ACTIVE_STATES.has(run.state) ? "" : run.atRest === true ? "at rest (measured)"
+    : run.atRest === false ? "NOT confirmed at rest" : "rest: checking…";
+  rest.className = `reason${run.atRest === false ? " rest-no" : ""}`;
+  rest.dataset.atRest = String(run.atRest ?? "");
   $("#live-run-id").textContent = run.id;
   $("#live-scenario").textContent = run.scenario || "—";
   $("#live-clock").textContent = run.clock || "—";
@@ -167,8 +198,8 @@ function renderAlarms(alarms) {
   list.textContent = "";
   if (!alarms.length) return list.append(el("li", { class: "none" }, "none"));
   for (const a of [...alarms].reverse()) {
-    list.append(el("li", { dataset: { level: a.level } }, el("span", { class: `lvl lvl-${a.level}` }, String(a.level).toUpperCase()),
-      alarmText(a)));
+    list.append(el("li", { dataset: { level: a.level, kind: a.kind || "limit" } },
+      el("span", { class: `lvl lvl-${a.level}` }, String(a.level).toUpperCase()), alarmText(a)));
   }
 }
 

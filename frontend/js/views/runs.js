@@ -1,8 +1,9 @@
 // The run archive: filters (scenario, result, clock, dates, who), a run's summary (cycle validity, shifts,
 // slip, timing, safety, events), plots of its recorded data from the CSV export (drag to zoom), the
-// downloads and the rerun command. Download links carry ?token= so they work as plain links.
+// downloads and the rerun command. A download or the rerun link gets a short-lived ticket for its one file
+// when it is used (api.js ticketUrl), never the token.
 
-import { api, tokenUrl } from "../api.js";
+import { api, ticketUrl } from "../api.js";
 import { staticPlot } from "../charts.js";
 import { $, ACTIVE_STATES, clearMsg, copyText, el, fmt, fmtTime, showError, stateBadge } from "../dom.js";
 import { on, state, unitOf } from "../store.js";
@@ -123,14 +124,18 @@ async function open(id) {
   const dl = r.downloads || {};
   if (Object.keys(dl).length) {
     const labels = { mcap: "MCAP archive", rrd: "rerun recording (.rrd)", mf4: "MF4 (ASAM MDF)", csv: "CSV (100 Hz)" };
+    const dlMsg = el("div", { class: "msg", hidden: true });
     box.append(el("h3", {}, "Downloads"), el("div", { class: "buttons", id: "rn-downloads" },
-      ...Object.entries(dl).map(([k, path]) => el("a", { href: tokenUrl(path), download: `${r.id}.${k}`, dataset: { kind: k } }, labels[k] || k))));
+      ...Object.entries(dl).map(([k, path]) => el("a", { href: path, download: `${r.id}.${k}`, dataset: { kind: k },
+        onclick: (e) => { e.preventDefault(); download(r.id, k, dlMsg); } }, labels[k] || k))), dlMsg);
     if (dl.rrd) {
-      const cmd = `rerun ${tokenUrl(dl.rrd, true)}`;
-      const input = el("input", { id: "rn-rerun", readonly: true, value: cmd, onfocus: (e) => e.target.select() });
-      const btn = el("button", { type: "button", onclick: () => copyText(cmd, btn) }, "Copy");
+      const input = el("input", { id: "rn-rerun", readonly: true, value: "rerun … (making a link)", onfocus: (e) => e.target.select() });
+      const fresh = async () => { input.value = `rerun ${await ticketUrl(r.id, { kind: "rrd" }, true)}`; return input.value; };
+      const btn = el("button", { type: "button", onclick: async () => copyText(await fresh(), btn) }, "Copy");
       box.append(el("h3", {}, "Open in rerun"), el("div", { class: "cmd" }, input, btn),
-        el("p", { class: "note" }, "Paste into a terminal where rerun is installed (pip install rerun-sdk). The link carries your token."));
+        el("p", { class: "note" }, "Paste into a terminal where rerun is installed (pip install rerun-sdk). The link holds a " +
+          "ticket for this file, good for 5 minutes (not your token); Copy makes a fresh one."));
+      fresh().catch((e) => { input.value = ""; showError(dlMsg, e, "rerun link: "); });
     }
     box.append(plotPanel(r));
   } else {
@@ -150,6 +155,21 @@ async function open(id) {
     box.append(el("h3", {}, "Events"), el("ul", { class: "events" }, ...events.map((e) =>
       el("li", {}, e.sim_time_s != null ? `t = ${fmt(e.sim_time_s, 2, "s")} ` : "", el("b", {}, e.type === "state" ? `${e.from} → ${e.to}` : e.type),
         e.reason ? ` — ${e.reason}` : "", e.level ? ` [${e.level}] ${e.channel} = ${fmt(e.value, 3, unitOf(e.channel))}` : ""))));
+  }
+}
+
+// the CSV export as the Runs view offers it: 100 Hz, every channel
+const DOWNLOAD_TICKETS = { csv: { kind: "csv", rate_hz: 100 } };
+
+async function download(runId, kind, msg) {
+  clearMsg(msg);
+  try {
+    const a = el("a", { href: await ticketUrl(runId, DOWNLOAD_TICKETS[kind] || { kind }), download: `${runId}.${kind}` });
+    document.body.append(a);
+    a.click(); // the browser's own download of the ticketed URL
+    a.remove();
+  } catch (e) {
+    showError(msg, e, `${kind}: `);
   }
 }
 

@@ -156,3 +156,46 @@ def test_csv_and_mf4_refuse_bad_arguments_and_foreign_files(arch, tmp_path):
     with pytest.raises(archive.NotAnArchiveError):
         exports.export_mf4(junk, tmp_path / "x.mf4")
     assert not (tmp_path / "x.csv").exists() and not (tmp_path / "x.mf4").exists()
+
+
+def test_a_csv_request_has_one_canonical_form_that_names_its_file():
+    from backend.services.catalog import BodyError
+
+    key = (50, ("vehicle_speed_kmh", "engine_speed_rpm", "gear"))  # the signal schema's order
+    for rate, chans in ((50, "gear,engine_speed_rpm,vehicle_speed_kmh"),
+                        (50.0, " gear , vehicle_speed_kmh,engine_speed_rpm"),
+                        (5e1, "gear,,gear,engine_speed_rpm,vehicle_speed_kmh,"),
+                        (50, "time_s,engine_speed_rpm,gear,vehicle_speed_kmh")):
+        assert exports.csv_request(rate, chans) == key, (rate, chans)
+    assert exports.csv_request(100, None) == (100, None)
+    names = {exports.csv_file_name(*k) for k in (key, (100, key[1]), (50, None), (50, ("gear",)))}
+    assert len(names) == 4
+    for rate, chans, field in ((3000, None, "rate_hz"), (33.5, None, "rate_hz"), (0, None, "rate_hz"),
+                               (100, " , ,", "channels")):
+        with pytest.raises(BodyError) as e:
+            exports.csv_request(rate, chans)
+        assert e.value.errors[0]["loc"] == ["query", field]
+
+
+def test_the_export_pool_makes_a_file_once_for_concurrent_requests_and_leaves_no_temporary(arch, tmp_path):
+    import concurrent.futures
+
+    path = arch[0]
+    pool = exports.ExportPool(workers=2)
+    out = tmp_path / "one.csv"
+    with concurrent.futures.ThreadPoolExecutor(4) as threads:  # 4 first requests at once
+        jobs = list(threads.map(lambda _: pool.csv(path, out, 1000, ("gear",)), range(4)))
+    for job in jobs:
+        job.result(timeout=300)
+    assert len({id(j) for j in jobs}) == 1  # one job, shared
+    header, body = read_csv(out.read_text())
+    assert header == ["time_s", "gear"] and len(body) == 1000
+    assert pool.csv(path, out, 1000, ("gear",)).done()  # made once: later requests get the file
+    bad = pool.csv(path, tmp_path / "bad.csv", 100, ("nope",))
+    with pytest.raises(ValueError, match="nope"):
+        bad.result(timeout=300)
+    mf4 = pool.mf4(path, tmp_path / "run.mf4")
+    mf4.result(timeout=300)
+    with MDF(tmp_path / "run.mf4") as mdf:
+        assert mdf.version == "4.10"
+    assert sorted(p.name for p in tmp_path.iterdir() if p.suffix != ".mcap") == ["one.csv", "run.mf4"]

@@ -635,3 +635,40 @@ def test_websocket_stalled_client_loses_frames_the_reader_loses_nothing(server):
     assert during["frames_queued"] <= 2 * hub.max_queue
     assert handoffs[0] - before["handoffs"] == n_blocks  # one loop wake-up per block, stalled client or not
     wait_until(lambda: on_loop(hub, lambda: hub.stats["sessions"]) == 0, "the aborted session did not end")
+
+
+def test_websocket_client_that_never_reads_its_replies_is_closed_not_queued(server):
+    """One client sends subscribe after subscribe and never reads: its replies (each ~4 kB: every channel's
+    name, unit and topic) fill the socket buffers, then at most MAX_REPLIES wait on the server; past that it is
+    closed with 1008, instead of its replies growing the server's memory (issue 12: RSS 505 -> 1083 MiB)."""
+    from websockets.asyncio.client import connect
+    from websockets.exceptions import ConnectionClosed
+
+    from backend.services.live import CLOSE_NOT_READING
+
+    url, hub = server
+    wait_until(lambda: on_loop(hub, lambda: hub.stats["sessions"]) == 0, "sessions left from another test")
+    request = json.dumps({"type": "subscribe", "channels": list(NAMES)})
+
+    async def main():
+        raw = socket.create_connection(("127.0.0.1", int(url.split(":")[2].split("/")[0])))
+        raw.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        ws = await connect(url, sock=raw, max_queue=1)
+        sent = 0
+        try:
+            while sent < 20_000:  # 80 MB of replies asked for, far more than any socket buffer holds
+                await asyncio.wait_for(ws.send(request), timeout=30)
+                sent += 1
+        except (ConnectionClosed, TimeoutError):  # the server stopped reading, or closed
+            pass
+        replies = 0
+        with pytest.raises(ConnectionClosed) as closed:
+            while True:  # now read: what was sent before the close, then the close itself
+                await asyncio.wait_for(ws.recv(), timeout=30)
+                replies += 1
+        return sent, replies, closed.value.rcvd
+
+    sent, replies, rcvd = asyncio.run(main())
+    assert rcvd is not None and rcvd.code == CLOSE_NOT_READING and "unread" in rcvd.reason, rcvd
+    assert replies < sent  # it was cut off, not served a backlog
+    wait_until(lambda: on_loop(hub, lambda: hub.stats["sessions"]) == 0, "the closed session did not end")
