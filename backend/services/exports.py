@@ -51,7 +51,7 @@ from pathlib import Path
 import numpy as np
 from asammdf import MDF, Signal
 
-from backend.services import archive, catalog
+from backend.services import archive
 from rt_worker.signals import NAMES, by_name
 
 WINDOW_S = 10.0  # sim seconds per read window: ~5 MB of trace at the default rates
@@ -228,6 +228,8 @@ def csv_request(rate_hz: float, channels: str | None, where: str = "query") -> t
     """The canonical (rate in Hz, channels or None for all) of a CSV request; BodyError (422) naming the
     parameter (in `where`). Channels not in this archive are the export's to refuse (an older archive may have
     others)."""
+    from backend.services import catalog  # here, not at the top: the pool's processes need none of its imports
+
     if not (0 < rate_hz <= archive.TICK_HZ and float(rate_hz).is_integer()) or archive.TICK_HZ % int(rate_hz):
         raise catalog.error([where, "rate_hz"], f"{rate_hz:g} Hz does not divide the {archive.TICK_HZ} Hz tick "
                                                 "rate (e.g. 10, 20, 50, 100, 400, 1000 Hz)")

@@ -403,6 +403,7 @@ class LiveHub:
         self._latest: dict[str, str] = {}  # coalesced type -> latest text, replayed to new subscriptions
         self.sessions = 0
         self._by_token: dict[int, set[asyncio.Event]] = {}  # token id -> its sessions' "revoked" events
+        self._revoked: set[int] = set()  # for a session registered after the revocation it missed (tokens stay revoked)
         self._closed_totals = dict.fromkeys(("frames_sent", "frames_dropped", "buckets_dropped",
                                              "messages_sent", "messages_dropped"), 0)
         self.blocks_published = self.handoffs = 0
@@ -481,6 +482,7 @@ class LiveHub:
             pass
 
     def _revoke(self, token_id: int) -> None:
+        self._revoked.add(token_id)
         for ev in self._by_token.pop(token_id, ()):
             ev.set()
 
@@ -589,6 +591,8 @@ async def live_session(websocket, hub: LiveHub, first_message: dict | None = Non
     hub.sessions += 1
     if token_id is not None:
         hub._by_token.setdefault(token_id, set()).add(revoked)
+        if token_id in hub._revoked:  # revoked between the caller's check of the token and now
+            revoked.set()
 
     def reply(obj: dict) -> None:
         if len(replies) >= MAX_REPLIES:

@@ -35,10 +35,14 @@ async function estop(source) {
   try {
     const r = await api("/estop", { method: "POST" });
     if (r.latched) pollHealth(); // the latch's who and when
-    if (r.effective) {
-      banner("bad", `E-STOP (${source}) at ${at}: run ${r.run} is brought to a fast safe stop. Watch the state.`);
+    const held = r.latched ? " Latched: no run starts until it is reset." : "";
+    if (r.run && r.effective) {
+      banner("bad", `E-STOP (${source}) at ${at}: run ${r.run} is brought to a fast safe stop. Watch the state.${held}`);
+    } else if (r.run) {
+      banner("bad", `E-STOP (${source}) at ${at}: run ${r.run}: ${r.detail || "not acknowledged"}.${held}`);
     } else {
-      banner("info", `E-stop (${source}) at ${at}: ${r.detail || "no run in progress"} (nothing to stop).`);
+      banner(r.latched ? "bad" : "info", `E-STOP (${source}) at ${at}: no run in progress` +
+        `${r.detail ? ` (${r.detail})` : ""}.${held}`);
     }
     if (r.run) setTimeout(() => refreshRun(r.run), 1500); // in case the live link is down
   } catch (e) {

@@ -138,3 +138,19 @@ def test_a_cancelled_calibration_leaves_the_table_and_cannot_be_applied(backend,
 def test_bad_calibration_requests_are_422(backend, body):
     r = backend.client().post("/api/calibrations/torque-cut", json=body)
     assert r.status_code == 422, r.text
+
+
+def test_the_cli_writes_the_table_only_where_out_says(param_set, tmp_path, capsys):
+    from rt_worker import cli
+
+    table = PARAMS_DIR / param_set / "torque_cut.json"
+    before = table.read_bytes()
+    args = ["calibrate", "torque-cut", "--pedals", "0.6", "--shifts", "2-3", "--workers", "1", "--search", "reduced",
+            "--params", param_set]
+    assert cli.main(args) == 0
+    assert "not written (give --out PATH" in capsys.readouterr().out
+    assert table.read_bytes() == before and sorted(p.name for p in table.parent.glob(".*")) == []
+    out = tmp_path / "torque_cut.json"
+    assert cli.main([*args, "--out", str(out)]) == 0
+    assert f"table: {out}" in capsys.readouterr().out
+    assert read_provenance(out)["base_table_sha256"] == _sha(table) and table.read_bytes() == before

@@ -407,7 +407,7 @@ def test_viewer_is_not_offered_start_or_edit_controls(console, backend):
         assert page.locator(sel).count() == 0, f"{sel} is offered to a viewer"
     expect(page.locator("#estop")).to_be_visible()
     page.click("#estop")  # a viewer may press it: with no run it is answered (and latches), not refused
-    expect(page.locator("#banner")).to_contain_text("E-stop")
+    expect(page.locator("#banner")).to_contain_text("no run in progress")
     expect(page.locator("#estop-latch")).to_be_visible()
     assert page.locator("#estop-reset").count() == 0
     reset_latch(backend)

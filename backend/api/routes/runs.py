@@ -121,8 +121,8 @@ def _archived(run_id: str, db: DB) -> Path:
              description="The URL carries `?ticket=` (signed by the server, good for this file and, for a CSV, "
                          "this rate and these channels, for a few minutes, while your token is valid) instead "
                          "of your token: URLs end up in browser and shell history.")
-def make_ticket(run_id: str, item: TicketIn, mcap: Annotated[Path, Depends(_archived)], key: TicketKey,
-                who: Viewer) -> TicketOut:
+def make_ticket(run_id: str, item: TicketIn, who: Viewer, key: TicketKey,
+                _: Annotated[Path, Depends(_archived)]) -> TicketOut:  # after the token: no run ids for strangers
     csv = exports.csv_request(item.rate_hz, None if item.channels is None else ",".join(item.channels), "body")
     query = ticket_query(item.kind, csv)
     text, t = auth.make_ticket(key, run_id, item.kind, query, who)
@@ -136,8 +136,8 @@ def make_ticket(run_id: str, item: TicketIn, mcap: Annotated[Path, Depends(_arch
                         "processes of their own; the request waits for it without holding a thread.",
             response_class=FileResponse,
             responses={200: {"content": {"application/octet-stream": {}, "text/csv": {}}}, 409: {}})
-async def download(run_id: str, kind: Literal["mcap", "rrd", "mf4", "csv"], csv: CsvQuery,
-                   mcap: Annotated[Path, Depends(_archived)], _: Downloader):
+async def download(run_id: str, kind: Literal["mcap", "rrd", "mf4", "csv"], csv: CsvQuery, _: Downloader,
+                   mcap: Annotated[Path, Depends(_archived)]):  # after the caller: no run ids for strangers
     name, media = FILES[kind]
     path = mcap.with_name(name)
     if kind == "csv":
@@ -155,4 +155,4 @@ async def _export(job) -> None:
     try:
         await asyncio.wrap_future(job)
     except ValueError as e:  # e.g. a channel this archive does not have
-        raise catalog.error(["query"], str(e)) from None
+        raise catalog.error(["query", "channels"], str(e)) from None
