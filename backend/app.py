@@ -72,7 +72,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                               on_trace=on_trace, on_lost=on_lost)
 
         manager = RunManager(db, settings.runs_dir, hub, link, settings.load_timeout_s, settings.archive_rates_hz,
-                             rerun_server.url if rerun_server else None, settings.min_free_disk_bytes)
+                             rerun_server.url if rerun_server else None, settings.min_free_disk_bytes,
+                             estop_db=Database(settings.database))
         app.state.settings, app.state.db, app.state.hub, app.state.manager = settings, db, hub, manager
         app.state.calibrations = CalibrationManager(db, settings.calibration_workers, settings.calibration_cluster)
         await asyncio.to_thread(manager.link.start)  # spawning and greeting the worker takes a moment
@@ -84,6 +85,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             if rerun_server is not None:
                 rerun_server.close()
             db.engine.dispose()
+            manager.estop_db.engine.dispose()
 
     app = FastAPI(title="TiL test cell", version=software_version(), lifespan=lifespan,
                   description="Transmission-in-the-loop test cell: scenarios, drive cycles, schedules, runs and "

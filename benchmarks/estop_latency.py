@@ -104,8 +104,9 @@ def _exports(cell: Cell, run_id: str, stop: threading.Event, counts: dict) -> No
         t.join(600)
 
 
-def _press_running(cell: Cell, scenario, presses: int) -> list[float]:
-    lat = []
+def _press_running(cell: Cell, scenario, presses: int) -> tuple[list[float], list[float]]:
+    """(request -> the worker's stopping event, request -> HTTP answer) per press [ms]."""
+    lat, http = [], []
     for _ in range(presses):
         r = cell.http.post("/api/runs", json={"scenario": scenario, "clock": "realtime", "duration_s": 600.0})
         assert r.status_code == 201, r.text
@@ -113,12 +114,15 @@ def _press_running(cell: Cell, scenario, presses: int) -> list[float]:
         cell.wait(run_id, ("running",))
         time.sleep(1.5)
         sent = time.time()
-        cell.http.post("/api/estop")
+        press = cell.http.post("/api/estop")
+        answered = time.time()
+        assert press.status_code == 200 and press.json()["effective"], press.text
         run = cell.wait(run_id, ("aborted", "finished", "faulted", "failed"))
         stop = next(e for e in run["summary"]["events"] if e["to"] == "stopping")
         lat.append((stop["wall_time"] - sent) * 1e3)
+        http.append((answered - sent) * 1e3)
         assert cell.http.post("/api/estop/reset").status_code == 200
-    return lat
+    return lat, http
 
 
 def _press_loading(cell: Cell, scenario, presses: int) -> tuple[list[float], int]:
@@ -153,19 +157,20 @@ def main() -> int:
         cell.wait(archive, ("finished",))
         two_h = _two_hour_cycle()
         print(f"2 h cycle: {len(json.dumps(two_h)) / 1e6:.2f} MB inline", flush=True)
-        quiet = _press_running(cell, "ftp75", args.presses)
-        print("quiet:", _stats(quiet), flush=True)
+        quiet, quiet_http = _press_running(cell, "ftp75", args.presses)
+        print(f"quiet: worker fast stop {_stats(quiet)}; HTTP answer {_stats(quiet_http)}", flush=True)
         stop, counts = threading.Event(), {}
         load = threading.Thread(target=_exports, args=(cell, archive, stop, counts), daemon=True)
         load.start()
         time.sleep(3.0)
         try:
-            loaded = _press_running(cell, two_h, args.presses)
+            loaded, loaded_http = _press_running(cell, two_h, args.presses)
             loading, never_moved = _press_loading(cell, two_h, args.presses)
         finally:
             stop.set()
             load.join(600)
-        print("48 exports + 2 h cycle running:", _stats(loaded), flush=True)
+        print(f"48 exports + 2 h cycle running: worker fast stop {_stats(loaded)}; HTTP answer "
+              f"{_stats(loaded_http)}", flush=True)
         print(f"48 exports + 2 h cycle loading (HTTP answer): {_stats(loading)}; cancelled without moving "
               f"{never_moved} of {args.presses}", flush=True)
         print(f"exports answered: {counts}", flush=True)

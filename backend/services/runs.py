@@ -89,8 +89,12 @@ class ActiveRun:
 
 class RunManager:
     def __init__(self, db: Database, runs_dir: Path, hub, link_factory, load_timeout_s: float,
-                 archive_rates_hz: dict | None = None, rerun_url: str | None = None, min_free_bytes: int = 0):
+                 archive_rates_hz: dict | None = None, rerun_url: str | None = None, min_free_bytes: int = 0,
+                 estop_db: Database | None = None):
         self.db, self.runs_dir, self.hub = db, runs_dir, hub
+        # the e-stop's catalog access has an engine (and connection pool) of its own: requests that hold the
+        # shared pool must never make a press wait for a connection
+        self.estop_db = estop_db or db
         self.load_timeout_s = load_timeout_s
         self.archive_rates_hz = archive_rates_hz or None
         self.rerun_url = rerun_url
@@ -246,9 +250,10 @@ class RunManager:
             # zmq still holds the message for the worker: it acts on it as soon as it reads its socket
             effective, detail = False, f"not acknowledged: {e}; latched, no run will start"
         run_id = run.id if run is not None else None
-        self._action(run_id, user, "estop", {"reason": why, "effective": effective, "detail": detail})
+        self._action(run_id, user, "estop", {"reason": why, "effective": effective, "detail": detail},
+                     db=self.estop_db)
         if run_id is not None:
-            self._update(run_id, stopped_by=user)
+            self._update(run_id, db=self.estop_db, stopped_by=user)
         self.hub.publish_message({"type": "estop", **self.latch.view()})
         return {"run": run_id, "effective": effective, "state": state, "detail": detail, "latched": True}
 
@@ -422,8 +427,8 @@ class RunManager:
                                       "clock": run.clock,
                                       "reason": lost_reason or (summary or {}).get("events", [{}])[-1].get("reason")})
 
-    def _update(self, run_id: str, **fields) -> None:
-        with self.db.sessions() as s:
+    def _update(self, run_id: str, db: Database | None = None, **fields) -> None:
+        with (db or self.db).sessions() as s:
             row = s.get(RunRow, run_id)
             if row is None:
                 return
@@ -433,8 +438,8 @@ class RunManager:
                 setattr(row, k, v)
             s.commit()
 
-    def _action(self, run_id: str | None, user: str, action: str, detail: dict) -> None:
-        with self.db.sessions() as s:
+    def _action(self, run_id: str | None, user: str, action: str, detail: dict, db: Database | None = None) -> None:
+        with (db or self.db).sessions() as s:
             s.add(OperatorAction(run_id=run_id, user=user, action=action, detail=detail))
             s.commit()
 

@@ -107,3 +107,41 @@ def test_a_two_hour_cycle_inline_loads_and_an_oversized_one_is_refused_with_its_
     huge = {**body, "description": "x" * (21 << 20)}
     r = c.post("/api/runs", json={"scenario": huge, "clock": "batch", "duration_s": 2.0})
     assert r.status_code == 413 and "20000000 bytes" in r.text
+
+
+def test_estop_and_other_requests_are_answered_while_48_exports_wait(backend):
+    """Observation 6: a viewer's 48 concurrent CSV exports delayed an e-stop to 26.9 s (and, holding the
+    catalog's connection pool while they waited, made other requests fail after 30 s)."""
+    import random
+
+    import httpx
+
+    from rt_worker.signals import NAMES
+
+    c = backend.client()
+    run_id = c.post("/api/runs", json={"scenario": "ftp75", "clock": "batch", "duration_s": 60.0}).json()["id"]
+    assert backend.wait_run(run_id)["state"] == "finished"
+    chans = [n for n in NAMES if n != "time_s"]
+    done, codes = [], []
+
+    def export(k):
+        pick = ",".join(random.Random(k).sample(chans, 5))
+        with httpx.Client(base_url=backend.url, headers={"Authorization": f"Bearer {backend.admin_token}"},
+                          timeout=600) as h:
+            codes.append(h.get(f"/api/runs/{run_id}/csv", params={"rate_hz": 100, "channels": pick}).status_code)
+        done.append(k)
+
+    threads = [threading.Thread(target=export, args=(k,)) for k in range(48)]
+    for t in threads:
+        t.start()
+    press = c.post("/api/estop")
+    pending_at_press = 48 - len(done)
+    health = c.get("/api/health")
+    runs = c.get("/api/runs")
+    for t in threads:
+        t.join(600)
+    assert press.status_code == 200 and press.json()["effective"] is True
+    assert pending_at_press > 0  # answered before the exports were through, not after them
+    assert health.status_code == 200 and runs.status_code == 200
+    assert codes == [200] * 48
+    _reset(backend)

@@ -21,7 +21,7 @@ _THREADS = ThreadPoolExecutor(max_workers=2, thread_name_prefix="estop")
 
 
 def _press(app, token: str | None) -> dict:
-    with app.state.db.sessions() as s:
+    with app.state.manager.estop_db.sessions() as s:  # its own pool: never waits behind other requests
         who = auth.lookup(s, token)
     if who is None:
         raise HTTPException(401, "a valid bearer token is needed", headers={"WWW-Authenticate": "Bearer"})

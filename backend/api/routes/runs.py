@@ -113,7 +113,11 @@ def _archive(row: RunRow) -> Path:
 
 
 def _archived(run_id: str, db: DB) -> Path:
-    return _archive(_get(db, run_id))  # a dependency: the catalog is read in the thread pool, not on the loop
+    path = _archive(_get(db, run_id))  # a dependency: the catalog is read in the thread pool, not on the loop
+    # the connection goes back to the pool before the route awaits its export: 48 waiting downloads held the
+    # whole pool (15) and every other request timed out after 30 s with a 500
+    db.close()
+    return path
 
 
 @router.post("/runs/{run_id}/tickets", response_model=TicketOut, status_code=201,
