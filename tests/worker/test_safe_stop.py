@@ -24,10 +24,10 @@ def estops():
     return {c.name: safe_stop.measure(*safe_stop.run_case(c)) for c in safe_stop.CASES}
 
 
-@pytest.mark.parametrize("case", [c.name for c in safe_stop.CASES])
+@pytest.mark.parametrize("case", safe_stop.CASES, ids=lambda c: c.name)
 def test_estop_stays_within_its_bounds_and_ends_at_measured_rest(estops, case):
-    m = estops[case]
-    assert m["vehicle_kmh_at_press"] >= safe_stop.CASES[[c.name for c in safe_stop.CASES].index(case)].speed_kmh
+    m = estops[case.name]
+    assert m["vehicle_kmh_at_press"] >= case.speed_kmh
     assert m["decel_max_rad_s2"] <= 1.02 * m["decel_limit_rad_s2"]         # from the measured speeds, 10 ms windows
     assert m["decel_max_rad_s2"] >= 0.9 * m["decel_limit_rad_s2"]          # ... and a stop, not a coast-down
     assert m["halfshaft_max_nm"] < m["halfshaft_limit_nm"]
