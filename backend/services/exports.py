@@ -269,6 +269,13 @@ def _write_mf4(mcap, out) -> None:
     export_mf4(mcap, out)
 
 
+def _lowest_priority() -> None:
+    """Export processes run at nice 19: on a small host (the worker busy-waits on one of two cores) they take
+    only the CPU time the backend leaves, so 48 exports cannot starve an e-stop's request (p99 0.8 s -> see
+    benchmarks/README.md)."""
+    os.nice(19)
+
+
 class ExportPool:
     """Makes export files once, in worker processes (see the module docstring); thread-safe."""
 
@@ -302,7 +309,7 @@ class ExportPool:
         if self._executor is None:
             # spawn, not fork: a fork of the backend would copy its threads' locks (zmq, logging) mid-use
             self._executor = concurrent.futures.ProcessPoolExecutor(
-                self.workers, mp_context=multiprocessing.get_context("spawn"))
+                self.workers, mp_context=multiprocessing.get_context("spawn"), initializer=_lowest_priority)
         try:
             return self._executor.submit(_make, *call)
         except BrokenProcessPool:  # a worker died (killed, out of memory): a fresh pool for the next ones

@@ -187,25 +187,20 @@ class WorkerLink:
 
     def call(self, cmd: str, timeout_s: float = 2.0, **args) -> dict:
         """The worker's reply (ok true or false); WorkerUnavailable when there is none."""
-        with self._lock:
-            if self.client is None:
-                raise WorkerUnavailable("no worker connected")
-            self.client.timeout_s = timeout_s
-            try:
-                reply = self.client.call(cmd, **args)
-            except TimeoutError:
-                raise WorkerUnavailable(f"the worker did not answer '{cmd}' within {timeout_s} s") from None
-        self.last_answer = time.monotonic()
-        return reply
+        return self._call(self._lock, "client", cmd, timeout_s, args)
 
     def priority_call(self, cmd: str, timeout_s: float = 1.0, **args) -> dict:
         """e-stop and stop: their own socket and lock, never behind a load or a status."""
-        with self._priority_lock:
-            if self.priority is None:
+        return self._call(self._priority_lock, "priority", cmd, timeout_s, args)
+
+    def _call(self, lock: threading.Lock, client: str, cmd: str, timeout_s: float, args: dict) -> dict:
+        with lock:
+            sock = getattr(self, client)
+            if sock is None:
                 raise WorkerUnavailable("no worker connected")
-            self.priority.timeout_s = timeout_s
+            sock.timeout_s = timeout_s
             try:
-                reply = self.priority.call(cmd, **args)
+                reply = sock.call(cmd, **args)
             except TimeoutError:
                 raise WorkerUnavailable(f"the worker did not answer '{cmd}' within {timeout_s} s") from None
         self.last_answer = time.monotonic()
