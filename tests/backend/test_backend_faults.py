@@ -1,6 +1,7 @@
 """The backend survives its own faults (issue 12, observations 7 and 8): a real `til serve` process with its
 spawned worker, its disk filling up, killed with -9 and restarted."""
 
+import json
 import os
 import signal
 import subprocess
@@ -126,3 +127,29 @@ def test_after_kill_9_the_worker_goes_and_a_restart_files_the_crashed_run(serve,
     r = s2.http.post("/api/runs", json={"scenario": "ftp75", "clock": "batch", "duration_s": 2.0})
     assert r.status_code == 201, r.text
     assert s2.wait(r.json()["id"])["state"] == "finished"
+
+
+def test_an_intruder_on_the_spawned_workers_ports_gets_nothing_and_the_estop_still_works(serve):
+    """Observation 1 against a real `til serve`: the ports are in the worker's command line for anyone to read."""
+    if os.geteuid() != 0:
+        pytest.skip("needs root to run the intruder as another OS user (setpriv)")
+    s = serve()
+    pid = s.health()["worker"]["pid"]
+    argv = Path(f"/proc/{pid}/cmdline").read_bytes().decode().split("\0")
+    cmd, trace, keys = (argv[argv.index(flag) + 1] for flag in ("--command-address", "--trace-address", "--keys"))
+    intruder = subprocess.Popen(["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups", sys.executable,
+                                 str(Path(__file__).resolve().parents[1] / "intruder.py"), cmd, trace, keys],
+                                stdout=subprocess.PIPE, text=True, cwd="/")
+    try:
+        time.sleep(1.0)  # its load and start are on the wire; the backend's own run goes beside its PULL
+        r = s.http.post("/api/runs", json={"scenario": "ftp75", "clock": "batch", "duration_s": 20.0})
+        assert r.status_code == 201, r.text  # the worker was idle: the intruder's load + start did nothing
+        run = s.wait(r.json()["id"])
+        out = json.loads(intruder.communicate(timeout=30)[0])
+    finally:
+        intruder.kill()
+    assert out == {"keys_readable": False, "replies": False, "trace": False}
+    assert run["state"] == "finished" and run["summary"]["ipc"]["blocks_dropped"] == 0
+    assert s.health()["status"] == "ok"
+    press = s.http.post("/api/estop").json()
+    assert press["effective"] is True and press["latched"] is True

@@ -11,6 +11,7 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import pytest
 import zmq
@@ -20,28 +21,7 @@ from rt_worker.worker.ipc import MAX_MESSAGE_BYTES, MessageTooLarge, WorkerClien
 SCENARIO = "shift-quality"
 TIL = [sys.executable, "-m", "rt_worker.cli"]
 
-INTRUDER = """
-import json, sys, zmq
-cmd, trace, keys = sys.argv[1:4]
-out = {}
-try:
-    open(keys + "/backend.key_secret").read()
-    out["keys_readable"] = True
-except OSError:
-    out["keys_readable"] = False
-ctx = zmq.Context()
-pull = ctx.socket(zmq.PULL); pull.linger = 0; pull.connect(trace)
-d = ctx.socket(zmq.DEALER); d.linger = 0; d.sndtimeo = 1000; d.connect(cmd)
-for i, c in enumerate(({"cmd": "load", "scenario": "shift-quality", "clock": "batch", "duration_s": 2.0},
-                       {"cmd": "start"}, {"cmd": "heartbeat"}, {"cmd": "status"})):
-    try:
-        d.send(json.dumps({**c, "id": i}).encode())
-    except zmq.Again:  # the handshake failed: there is nobody to send to
-        pass
-out["replies"] = bool(d.poll(3000))
-out["trace"] = bool(pull.poll(4000))
-print(json.dumps(out), flush=True)
-"""
+INTRUDER = Path(__file__).resolve().parents[1] / "intruder.py"
 
 
 def _as_nobody() -> list[str]:
@@ -51,7 +31,7 @@ def _as_nobody() -> list[str]:
 
 
 def test_another_os_user_without_the_keys_gets_no_reply_changes_nothing_and_takes_no_trace(served):
-    intruder = subprocess.Popen([*_as_nobody(), sys.executable, "-c", INTRUDER, served.cmd, served.trace,
+    intruder = subprocess.Popen([*_as_nobody(), sys.executable, str(INTRUDER), served.cmd, served.trace,
                                  str(served.keys.folder)], stdout=subprocess.PIPE, text=True, cwd="/")
     try:
         time.sleep(1.5)  # the intruder's load + start are on the wire by now
