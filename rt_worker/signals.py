@@ -37,7 +37,7 @@ SIGNALS = (
     Signal("input_shaft_torque_nm", "N m", "input_dyno", "input shaft torque meter"),
     Signal("crank_angle_rad", "rad", "input_dyno", "crank angle, 0..4 pi"),
     *[Signal(f"combustion_mod_{j + 1}_nm", "N m", "input_dyno_command",
-             f"combustion modulation k_c,{j + 1} sent to the drive")
+             f"combustion modulation (J_m/J_e) k_c,{j + 1} sent to the drive")
       for j in range(N_KC_MAX)],
     Signal("turbine_speed_rpm", "rpm", "transmission", "turbine speed"),
     Signal("gear", "-", "transmission", "engaged gear (-1 R, 0 N/P)"),

@@ -14,7 +14,7 @@ from rt_worker.model.torque_pulse import N_KC_MAX
 
 # setpoints, model -> bench
 SP_IN_TORQUE_MEAN_NM = 0     # input dyno mean torque setpoint
-SP_IN_INERTIA_MOD = 1        # inertia-pulse modulation, omega^2 [rad^2/s^2]
+SP_IN_INERTIA_MOD = 1        # inertia-pulse modulation, (J_m/J_e) omega^2 [rad^2/s^2] (side.py: eq. 2 on the pulse)
 SP_IN_PULSE_MAP = 2          # 0: normal combustion maps, n: misfire maps of cylinder n
 SP_IN_PULSE_ON = 3           # 1: the drive plays the crank-angle maps
 SP_OUT_SPEED_L = 4           # left output dyno speed setpoint [rad/s]

@@ -28,7 +28,6 @@ RX_TARGET = TCU_TX.index("shift_target_gear")
 RX_PHASE = TCU_TX.index("shift_phase")
 RX_REQ = TCU_TX.index("torque_reduction_request")
 
-FIRING_BUFFER = 512
 EV_MISFIRE = 1      # value: cylinder, 0 = off
 EV_PULSE = 2        # value: 1 on, 0 off
 EV_FORCE_GEAR = 3   # value: gear to hold, 0 = shift maps again
@@ -82,23 +81,19 @@ class ModelState(NamedTuple):
     body: np.ndarray
     wheels: np.ndarray
     brakes: np.ndarray
-    firing: np.ndarray        # shaft-torque history for the firing-synchronous mean
     misc: np.ndarray          # M_* below
     out: np.ndarray           # this tick's values for the recorder (O_*)
 
 
-M_FIRE_IDX = 0
-M_FIRE_SUM = 1
-M_EV_NEXT = 2
-M_MISFIRE = 3
-M_PULSE_ON = 4
-M_FORCED_GEAR = 5
-M_SHAFT_MEAN = 6
-M_MU_L_SET = 7      # live overrides of the schedules (the operator's `set` during a run); NaN = follow it
-M_MU_R_SET = 8
-M_GRADE_SET = 9     # [%]
-M_STOPPING = 10     # 1 once the model side is in its stop mode (step's stop_mps2 > 0)
-N_MISC = 11
+M_EV_NEXT = 0
+M_MISFIRE = 1
+M_PULSE_ON = 2
+M_FORCED_GEAR = 3
+M_MU_L_SET = 4      # live overrides of the schedules (the operator's `set` during a run); NaN = follow it
+M_MU_R_SET = 5
+M_GRADE_SET = 6     # [%]
+M_STOPPING = 7      # 1 once the model side is in its stop mode (step's stop_mps2 > 0)
+N_MISC = 8
 
 O_PEDAL, O_BRAKE, O_SELECTOR, O_MU_L, O_MU_R, O_GRADE, O_TMEAN, O_CUT, O_TSET, O_GEAR_REQ, O_VREF = range(11)
 N_OUT = 11
@@ -107,7 +102,7 @@ N_OUT = 11
 def make_state() -> ModelState:
     return ModelState(np.zeros(engine.N_STATE), np.zeros(ecu.N_STATE), np.zeros(driver.N_STATE),
                       np.zeros(vehicle.N_BODY_STATE), np.zeros((vehicle.N_WHEELS, vehicle.N_WHEEL_STATE)),
-                      np.zeros((vehicle.N_WHEELS, 2)), np.zeros(FIRING_BUFFER), _misc(), np.zeros(N_OUT))
+                      np.zeros((vehicle.N_WHEELS, 2)), _misc(), np.zeros(N_OUT))
 
 
 def _misc() -> np.ndarray:
@@ -135,22 +130,6 @@ def step_value(xs, ys, at, default):
     return v
 
 
-@njit(cache=True, inline="always")
-def firing_mean(ms, value, w, dt):
-    """Mean of the shaft torque over the last firing interval (180 deg for an inline-4): it removes the
-    pulse's orders from the inertia compensation without the lag of a low-pass filter."""
-    m = ms.misc
-    buf = ms.firing                      # cumulative sums, so any window length costs the same
-    idx = int(m[M_FIRE_IDX])
-    m[M_FIRE_SUM] += value
-    buf[idx % FIRING_BUFFER] = m[M_FIRE_SUM]
-    m[M_FIRE_IDX] = idx + 1
-    n = int(min(max(np.pi / max(abs(w), 1.0) / dt, 1.0), FIRING_BUFFER - 1))
-    if idx < n:
-        return m[M_FIRE_SUM] / (idx + 1)
-    return (m[M_FIRE_SUM] - buf[(idx - n) % FIRING_BUFFER]) / n
-
-
 @njit(cache=True)
 def initial_state(mp, ms, prog, v0, w_engine, gear):
     ms.engine[:] = 0.0
@@ -158,7 +137,6 @@ def initial_state(mp, ms, prog, v0, w_engine, gear):
     ms.ecu[ecu.S_IDLE_INT] = mp.ecu.idle_torque_min_nm
     ms.ecu[ecu.S_GEAR_REQ] = gear
     ms.driver[:] = 0.0
-    ms.firing[:] = 0.0
     ms.misc[:] = 0.0
     ms.misc[M_PULSE_ON] = 1.0
     ms.misc[M_MU_L_SET] = np.nan
@@ -261,11 +239,16 @@ def step(mp, ms, prog, t, meas, rx, setp, tx, dt, stop_mps2):
     misfire = misc[M_MISFIRE]
     if misfire > 0.5 and t_eff > 0.0:
         t_eff *= 1.0 - 1.0 / ep.cylinders   # one cylinder's combustion missing
-    # the firing-synchronous mean keeps the pulse out of the compensation; without a pulse the raw
-    # reading has no lag at all
-    shaft_mean = firing_mean(ms, meas[bi.M_IN_TORQUE], w_e, dt)
-    shaft = shaft_mean if misc[M_PULSE_ON] > 0.5 else meas[bi.M_IN_TORQUE]
-    t_set = engine.torque_setpoint(ep, t_eff, w_e, shaft, mp.motor_inertia_kg_m2)
+    # eq. 2 takes this tick's shaft torque as measured, pulse and all (issue 13, obs. 1). With J_m > J_e the
+    # compensation is positive acceleration feedback, so any delay in its dw/dt estimate takes damping out
+    # of the shuffle mode (a 180-deg firing mean, 12 ms at 1250 rpm, took all of it): no filter here.
+    t_set = engine.torque_setpoint(ep, t_eff, w_e, meas[bi.M_IN_TORQUE], mp.motor_inertia_kg_m2)
+    # the pulse obeys eq. 2 too. The engine: J_e dw/dt = T_e + T_p - C_e w - T_shaft; the rotor:
+    # J_m dw/dt = T_airgap - T_shaft. T_airgap = T_shaft + (J_m/J_e)(T_e + T_p - C_e w - T_shaft) gives both
+    # the same dw/dt: the mean part is t_set above, whose unfiltered T_shaft also carries the shaft's pulse
+    # back; the maps' part is the pulse T_p scaled by J_m/J_e. Unscaled, the rotor spent the pulse on its
+    # own larger inertia and the input shaft got (J_e + J_load)/(J_m + J_load) of the engine's (75 %).
+    k_pulse = mp.motor_inertia_kg_m2 / ep.inertia_kg_m2
     # combustion modulation at the load the engine now makes
     t_zero = engine.map_torque(ep, w_e, 0.0)
     t_full = engine.map_torque(ep, w_e, 1.0)
@@ -275,9 +258,9 @@ def step(mp, ms, prog, t, meas, rx, setp, tx, dt, stop_mps2):
         kc = 0.0
         if j < mp.kc_table.shape[0] and w_e > 10.0:
             kc = kc_lookup(rpm, pedal_eq, mp.kc_speed_rpm, mp.kc_pedal, mp.kc_table[j])
-        setp[bi.SP_IN_KC + j] = kc
+        setp[bi.SP_IN_KC + j] = k_pulse * kc
     setp[bi.SP_IN_TORQUE_MEAN_NM] = t_set
-    setp[bi.SP_IN_INERTIA_MOD] = w_e * w_e
+    setp[bi.SP_IN_INERTIA_MOD] = k_pulse * w_e * w_e
     setp[bi.SP_IN_PULSE_MAP] = misfire
     setp[bi.SP_IN_PULSE_ON] = misc[M_PULSE_ON]
     setp[bi.SP_SELECTOR] = selector

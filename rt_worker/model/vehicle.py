@@ -144,7 +144,9 @@ def step(p, tp, peaks, bp, body, wheels, brakes, shaft_l_nm, shaft_r_nm, brake_d
         fz = wheels[i, W_FZ]
         if wheels[i, W_MODE] == ROLL:
             t_drive = shaft_l_nm if i == 0 else (shaft_r_nm if i == 1 else 0.0)
-            fx = (t_drive - wheels[i, W_TBRAKE]) / r - j * a / r
+            # wheel moment balance J w' = T_drive - T_brake - F_x r with w' = a / r (rolls):
+            # F_x = (T_drive - T_brake)/r - J a / r^2; [kg m^2][m/s^2]/[m^2] = N (issue 13, obs. 8)
+            fx = (t_drive - wheels[i, W_TBRAKE]) / r - j * a / (r * r)
             wheels[i, W_FX] = fx
             wheels[i, W_OMEGA] = v_new / r
             # linear-region band state, so the state is near-continuous if the wheel leaves ROLL

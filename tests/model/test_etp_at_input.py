@@ -12,13 +12,17 @@ from rt_worker.etp import standin_engine
 from rt_worker.model.torque_pulse import N_KC_MAX, combustion_pulse, cylinder_phase_offsets_rad, map_value
 
 
-def steady_run(rpm: float, pedal: float, misfire: int = 0, gear: int = 3):
+def steady_run(rpm: float, pedal: float, misfire: int = 0, gear: int = 3, j_motor_eq_je: bool = True):
+    """Steady run, outputs held. j_motor_eq_je (default): the rotor has the engine's inertia, so eq. 2 is the
+    identity and the air-gap torque is the engine's crank torque, the maps as played; with the reference
+    J_motor the drive plays them scaled by J_m/J_e (side.py) and only the shaft's pulse is the engine's."""
     p = paramset.load()
+    overrides = {"input_dyno.rotor_inertia_kg_m2": p.model.engine.inertia_kg_m2} if j_motor_eq_je else {}
     gp = p.bench.gearbox
     w_wheel = rpm * np.pi / 30 / (gp.gear_ratios[gear - 1] * gp.final_drive)
     events = [{"t_s": 0, "force_gear": gear}] + ([{"t_s": 0.5, "misfire": misfire}] if misfire else [])
     sc = scenario.parse({
-        "name": f"etp-{rpm:.0f}", "profile": {"pedal": [[0, pedal]], "selector": [[0, "D"]]},
+        "name": f"etp-{rpm:.0f}", "overrides": overrides, "profile": {"pedal": [[0, pedal]], "selector": [[0, "D"]]},
         "output_hold": [[0, w_wheel]], "events": events, "duration_s": 3.0,
         "initial": {"speed_kmh": w_wheel * p.model.vehicle.wheel_radius_m * 3.6, "gear": gear},
         "recording": {"rate_hz": 4000}})
@@ -108,3 +112,20 @@ def test_misfire_shows_half_order_and_the_missing_pulse_at_its_cylinder(cyl):
     stroke = [deficit[(deg - t) % 720 < 180].sum() for t in tdc]
     assert int(np.argmax(stroke)) == cyl - 1
     assert stroke[cyl - 1] > 3.0 * max(s for i, s in enumerate(stroke) if i != cyl - 1)
+
+
+@pytest.mark.parametrize("rpm, pedal", [(1250.0, 0.3), (3000.0, 0.6)])
+def test_pulse_at_the_input_shaft_is_the_engines_with_a_heavier_rotor(rpm, pedal):
+    """With J_motor > J_e the drive plays the pulse scaled by J_m/J_e (eq. 2 on the whole torque), so the
+    input shaft sees the pulse it would behind the engine itself (the run with J_motor = J_e); unscaled it
+    got (J_e + J_load)/(J_m + J_load) of it, 75 %. Order 2 (firing), within what the ~1.4 ms delay of the
+    shaft-torque feedback through eq. 2 leaves (issue 13, observation 1)."""
+    orders = {}
+    for same in (True, False):
+        tr, _ = steady_run(rpm, pedal, j_motor_eq_je=same)
+        theta = np.unwrap(tr["crank_angle_rad"], period=4 * np.pi)
+        orders[same] = order_spectrum(theta, tr["input_shaft_torque_nm"], orders=(2,))[2]
+    (a_eng, ph_eng), (a_bench, ph_bench) = orders[True], orders[False]
+    assert a_eng > 10.0                                  # a real pulse to compare
+    assert abs(a_bench / a_eng - 1.0) < 0.10, (a_bench, a_eng)
+    assert abs((ph_bench - ph_eng + 180) % 360 - 180) < 10.0
