@@ -305,10 +305,12 @@ class RunManager:
             if run is None or run.archive_error is not None:
                 return
             run.archive_error = why
-            for sink in (run.archive, run.rerun):
-                if sink is not None:
-                    with contextlib.suppress(Exception):
-                        sink.close() if sink is run.rerun else sink.close(None, "aborted")
+            with contextlib.suppress(Exception):  # whatever of the archive can still be closed
+                if run.archive is not None:
+                    run.archive.close(None, "aborted")
+            with contextlib.suppress(Exception):
+                if run.rerun is not None:
+                    run.rerun.close()
             run.archive = run.rerun = None
             run.pending.clear()
         self.hub.publish_message({"type": "event", "event": {"type": "error", "error": f"archive failed: {why}"}})

@@ -13,6 +13,7 @@ from rt_worker.model import driver, ecu, engine, vehicle
 from rt_worker.model.can_link import ECU_TX, TCU_TX
 from rt_worker.model.engine import RAD_S_PER_RPM, interp
 from rt_worker.model.torque_pulse import kc_lookup
+from rt_worker.safety import all_finite
 
 # CAN signal positions (the order is the DBC contract in can_link.py)
 TX_SPEED = ECU_TX.index("engine_speed_rpm")
@@ -146,20 +147,12 @@ def initial_state(mp, ms, prog, v0, w_engine, gear):
 
 
 @njit(cache=True, inline="always")
-def _finite(a):
-    for i in range(a.shape[0]):
-        if not np.isfinite(a[i]):
-            return False
-    return True
-
-
-@njit(cache=True, inline="always")
 def finite(ms):
     """Every state the model carries from tick to tick is finite (misc's NaN slots mean "no override" and
     O_VREF is NaN without a cycle: both left out)."""
-    ok = _finite(ms.engine) and _finite(ms.ecu) and _finite(ms.driver) and _finite(ms.body)
+    ok = all_finite(ms.engine) and all_finite(ms.ecu) and all_finite(ms.driver) and all_finite(ms.body)
     for i in range(vehicle.N_WHEELS):
-        ok = ok and _finite(ms.wheels[i]) and _finite(ms.brakes[i])
+        ok = ok and all_finite(ms.wheels[i]) and all_finite(ms.brakes[i])
     for i in range(O_VREF):
         ok = ok and np.isfinite(ms.out[i])
     return ok
