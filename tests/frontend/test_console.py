@@ -127,7 +127,7 @@ def test_live_run_start_charts_move_and_stop(console, backend):
     c = console("operator")
     page = c.page
     expect(page.locator("#charts .chart-card")).to_have_count(5)  # speeds, torques, slip, gear/phase, mu/grade
-    run_id = start_from_page(c, 10)
+    run_id = start_from_page(c, 60)  # still running when a loaded machine gets to the checks
     expect(page.locator("#live-state")).to_have_attribute("data-state", "running", timeout=START_TIMEOUT_MS)
     expect(page.locator("#run-badge")).to_contain_text("running")
     before = c.stats()
