@@ -134,7 +134,10 @@ class RunOut(BaseModel):
     started_at: datetime | None
     ended_at: datetime | None
     parameter_set_sha256: str
-    summary: dict | None = None
+    summary: dict | None = Field(None, description=(
+        "til sim's run summary: `cycle` the EPA speed validity, `driveline` the driveline validity (verdict, and "
+        "per item name, label, value, unit, limit, verdict pass/fail/not applicable, t_s of the worst point), "
+        "shifts, slip, energy, safety; plus the worker's state, events and timing"))
     live: dict | None = Field(None, description="sim time, blocks, alarms and timing while the run is active")
     downloads: dict[str, str] = Field(default_factory=dict)
 

@@ -26,6 +26,7 @@ def _progress(t: float, total: float) -> None:
 
 def cmd_sim(args) -> int:
     from rt_worker import scenario, sim
+    from rt_worker.analysis import driveline_validity as dv
 
     sc = scenario.load(args.scenario)
     if args.out:
@@ -55,6 +56,9 @@ def cmd_sim(args) -> int:
                   f"max error {cyc['max_speed_error_kmh']:.2f} km/h, rms {cyc['rmsse_kmh']:.2f} km/h")
         print(f"  max slip left {s['max_slip']['left']:.3f}, right {s['max_slip']['right']:.3f}; "
               f"energy balance error {100 * s['energy_balance_error']:.4f} %")
+        print(f"  driveline validity: {s['driveline']['verdict'].upper()}")
+        for line in dv.text(s["driveline"]):
+            print(f"    {line}")
         if args.plot:
             print(f"  plot: {args.plot}")
         if args.out:

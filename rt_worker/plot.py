@@ -17,6 +17,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from numpy.lib.stride_tricks import sliding_window_view  # noqa: E402
 
+from rt_worker.analysis import driveline_validity as dv  # noqa: E402
 from rt_worker.analysis.cycle_validity import MPH_MPS  # noqa: E402
 
 FIGSIZE_IN = (12.0, 16.0)
@@ -49,9 +50,11 @@ def _title(result) -> str:
     cyc_txt = (f"cycle {cyc['name']}: {cyc['violations']} violations ({cyc['violation_time_s']:.1f} s), "
                f"max |v - schedule| {cyc['max_speed_error_kmh']:.2f} km/h" if cyc else "no drive cycle")
     slip = s["max_slip"]
+    dl = s.get("driveline")
     return (f"{result.scenario}  ({s['sim_time_s']:.0f} s, {s['distance_km']:.2f} km, {s['shifts']} shifts)\n"
             f"{cyc_txt}   |   max slip L/R {slip['left']:.3f}/{slip['right']:.3f}   |   "
-            f"energy balance error {s['energy_balance_error']:.1e}")
+            f"energy balance error {s['energy_balance_error']:.1e}"
+            + (f"\n{dv.headline(dl)}" if dl else ""))
 
 
 def _speed(ax, result, tr):

@@ -17,6 +17,7 @@ import numpy as np
 from numba import njit
 
 from rt_worker import safety
+from rt_worker.analysis import driveline_validity as dv
 from rt_worker.analysis.cycle_validity import check_trace
 from rt_worker.analysis.shift_quality import shifts_detail
 from rt_worker.bench import gearbox as gb
@@ -36,7 +37,8 @@ DBC = MAPS_DIR / "can" / "til.dbc"
 # summary accumulators
 A_MAX_SLIP_L, A_MAX_SLIP_R, A_UP, A_DOWN, A_GEARS_SEEN, A_LAST_GEAR = 0, 1, 2, 3, 4, 5
 A_STOP_TIME, A_IDLE_MIN_RPM, A_IDLE_MAX_RPM, A_NONFINITE, A_MAX_ACCEL, A_STOPS, A_IN_STOP = 6, 7, 8, 9, 10, 11, 12
-N_ACC = 13
+A_DV = 13   # the driveline validity block (dv.track), dv.N_SLOTS slots from here
+N_ACC = A_DV + dv.N_SLOTS
 STOP_SETTLE_S = 2.0   # a stop counts for the idle check once the car has stood this long
 
 
@@ -54,6 +56,7 @@ def make_buffers() -> Buffers:
     acc = np.zeros(N_ACC)
     acc[A_IDLE_MIN_RPM] = np.inf
     acc[A_IDLE_MAX_RPM] = -np.inf
+    dv.init_block(acc, A_DV, DT, dv.load_limits())
     return Buffers(np.zeros(bi.N_SETPOINTS), np.zeros(bi.N_MEASUREMENTS), np.zeros(len(ECU_TX)),
                    np.zeros(len(ECU_TX)), np.zeros(len(TCU_TX)), np.zeros(len(TCU_TX)), acc)
 
@@ -154,6 +157,7 @@ def accumulate(acc, row, dt):
     for c in range(row.shape[0]):
         if c != CH.schedule_speed_kmh and not math.isfinite(row[c]):
             acc[A_NONFINITE] = 1.0
+    dv.track(acc, A_DV, row, dt)  # half-shaft band, start-up, slip at mu 1: at the tick rate (no aliasing)
 
 
 @njit(cache=True, inline="always")
@@ -298,6 +302,7 @@ class Simulation:
             cyc = check_trace(self.cycle.time_s, self.cycle.speed_mps, tr["time_s"], tr["vehicle_speed_kmh"] / 3.6)
             cyc = {"name": self.cycle.name, **cyc.to_dict()}
         gears_seen = [g for g in range(1, 7) if (int(acc[A_GEARS_SEEN]) >> (g - 1)) & 1]
+        shifts = shifts_detail(tr, self.params.values)
         sim_t = self.tick * DT
         return {
             "scenario": self.scenario.name,
@@ -313,6 +318,9 @@ class Simulation:
             "downshifts": int(acc[A_DOWN]),
             "gears_used": gears_seen,
             "cycle": cyc,
+            # half-shaft oscillation, start-up, hunting, creep, roll-back, slip: each value, unit, limit, verdict
+            "driveline": dv.check(acc, A_DV, tr, shifts, self.prog.closed_loop, self.scenario.output_hold,
+                                  dv.load_limits()),
             "max_slip": {"left": float(acc[A_MAX_SLIP_L]), "right": float(acc[A_MAX_SLIP_R])},
             **self.energy_report(),
             "idle": {"stops": int(acc[A_STOPS]),
@@ -323,7 +331,7 @@ class Simulation:
             "final_gear": int(self.ps.tcu[tcu.S_GEAR]),
             "safety": self.safety_report(),
             # per shift: phases, output torque dip/overshoot, jerk, flare, tie-up, clutch energy (at the trace rate)
-            "shifts_detail": shifts_detail(tr, self.params.values),
+            "shifts_detail": shifts,
         }
 
     def energy_report(self) -> dict:

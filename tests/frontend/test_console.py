@@ -360,8 +360,19 @@ def test_finished_run_in_the_archive_with_summary_and_downloads(console, backend
     row.click()
     expect(page.locator("#rn-validity")).to_contain_text("VALID")
     summary = page.locator("#rn-summary")
-    for text in ("Drive cycle", "max speed error", "Shifts", "Wheel slip", "Timing", "Safety"):
+    for text in ("Drive cycle", "max speed error", "Driveline validity", "Shifts", "Wheel slip", "Timing", "Safety"):
         expect(summary).to_contain_text(text)
+    # the driveline validity items beside the EPA check: each with the API's verdict, its unit and limit
+    driveline = api.get(f"/api/runs/{run_id}").json()["summary"]["driveline"]
+    expect(page.locator("#rn-driveline")).to_have_text(driveline["verdict"].upper())
+    for it in driveline["items"]:
+        cell = page.locator(f'#rn-summary [data-item="{it["name"]}"]')
+        expect(cell).to_have_attribute("data-verdict", it["verdict"])
+        expect(cell).to_have_class(re.compile({"pass": "good", "fail": "bad"}.get(it["verdict"], "note")))
+        if it["verdict"] != "not applicable":
+            expect(cell).to_contain_text(f'{it["verdict"].upper()}: ')
+            digits = {"N m": 1, "s": 1, "m": 3, "-": 3, "shifts": 0}[it["unit"]]  # runs.js DIGITS
+            expect(cell).to_contain_text(f'(limit {it["limit"]:.{digits}f} {it["unit"]})')
     links = page.locator("#rn-downloads a")
     expect(links).to_have_count(4)
     kinds = set()

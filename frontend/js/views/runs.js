@@ -1,5 +1,5 @@
-// The run archive: filters (scenario, result, clock, dates, who), a run's summary (cycle validity, shifts,
-// slip, timing, safety, events), plots of its recorded data from the CSV export (drag to zoom), the
+// The run archive: filters (scenario, result, clock, dates, who), a run's summary (cycle validity, driveline
+// validity, shifts, slip, timing, safety, events), plots of its recorded data from the CSV export (drag to zoom), the
 // downloads and the rerun command. A download or the rerun link gets a short-lived ticket for its one file
 // when it is used (api.js ticketUrl), never the token.
 
@@ -80,8 +80,9 @@ function summaryCards(s) {
       ok ? "VALID (EPA ±2 mph / ±1 s)" : `INVALID: ${c.violations} violation(s), ${fmt(c.violation_time_s, 1, "s")}`)),
     kv("max speed error", fmt(c.max_speed_error_kmh, 2, "km/h")), kv("RMSSE", fmt(c.rmsse_kmh, 2, "km/h")),
     (c.violation_list || []).slice(0, 8).map((v, i) => kv(`violation ${i + 1}`,
-      `${fmt(v[0], 1)}–${fmt(v[1], 1, "s")} ${v[2]}, worst ${fmt(v[3], 2, "km/h")} beyond`))));
+      `${fmt(v.start_s, 1)}–${fmt(v.end_s, 1, "s")} ${v.kind}, worst ${fmt(v.worst_excess_kmh, 2, "km/h")} beyond`))));
   }
+  if (s.driveline) out.push(drivelineCard(s.driveline));
   out.push(card("Shifts", kv("shifts", `${s.shifts ?? "—"} (${s.upshifts ?? "—"} up, ${s.downshifts ?? "—"} down)`),
     kv("gears used", (s.gears_used || []).join(", ") || "—"), kv("final gear", s.final_gear ?? "—")));
   out.push(card("Wheel slip", kv("max left", fmt(s.max_slip?.left, 3, "(ratio)")), kv("max right", fmt(s.max_slip?.right, 3, "(ratio)"))));
@@ -95,6 +96,26 @@ function summaryCards(s) {
     kv("trips", (sf.trips || []).map((x) => (typeof x === "string" ? x : `${String(x.level).toUpperCase()}: ${alarmText(x)}`)).join("; ") || "none"),
     kv("distance", fmt(s.distance_km, 3, "km")), kv("energy balance error", fmt((s.energy_balance_error ?? NaN) * 100, 3, "%"))));
   return out;
+}
+
+// decimals per unit of a driveline validity item
+const DIGITS = { "N m": 1, s: 1, m: 3, "-": 3, shifts: 0 };
+const NA = "not applicable";
+
+// the summary's `driveline` block (rt_worker/analysis/driveline_validity.py): per item its value, unit, limit,
+// verdict and the time of the worst point
+function drivelineCard(d) {
+  const ok = d.verdict === "pass";
+  return card("Driveline validity",
+    kv("verdict", el("b", { class: ok ? "good" : "bad", id: "rn-driveline" }, ok ? "PASS" : "FAIL")),
+    d.items.map((it) => {
+      const dg = DIGITS[it.unit] ?? 2;
+      const text = it.verdict === NA ? NA
+        : `${it.verdict.toUpperCase()}: ${it.value == null ? "non-finite" : fmt(it.value, dg, it.unit)} (limit ${fmt(it.limit, dg, it.unit)})`
+          + (it.t_s != null ? ` at ${fmt(it.t_s, 2, "s")}` : "");
+      const cls = it.verdict === "pass" ? "good" : it.verdict === "fail" ? "bad" : "note";
+      return kv(it.label, el("span", { class: cls, dataset: { item: it.name, verdict: it.verdict } }, text));
+    }));
 }
 
 async function open(id) {
