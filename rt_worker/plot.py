@@ -160,7 +160,7 @@ def plot_run(result, path, zoom_s: float | None = None) -> Path:
     fig = plt.figure(figsize=FIGSIZE_IN, dpi=DPI)
     # rows 3 and 5 are spacers: the zoom has its own time axis and needs room for its labels
     gs = fig.add_gridspec(9, 1, height_ratios=[1.4, 1.1, 1.1, 0.22, 0.8, 0.32, 1.0, 1.0, 0.7], hspace=0.12,
-                          left=0.07, right=0.93, top=0.95, bottom=0.04)
+                          left=0.07, right=0.93, top=0.93, bottom=0.04)
     main = [fig.add_subplot(gs[i]) for i in (0, 1, 2, 6, 7, 8)]
     for ax in main[1:]:
         ax.sharex(main[0])

@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import functools
 import math
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -313,20 +314,31 @@ def check(block: np.ndarray, base: int, tr, shifts: list[dict], closed_loop: boo
     return {"verdict": "fail" if "fail" in verdicts else "pass", "items": items}
 
 
-def _line(it: dict, label: str) -> str:
-    if it["verdict"] == NA:
-        return f"{label}: {NA}"
-    val = "non-finite" if it["value"] is None else f"{it['value']:.3g} {it['unit']}"
-    at = f" at {it['t_s']:.2f} s" if it["t_s"] is not None else ""
-    return f"{it['verdict'].upper()} {label}: {val} (limit {it['limit']:g}){at}"
+def _value(it: dict) -> str:
+    unit = "" if it["unit"] == "-" else f" {it['unit']}"
+    return "non-finite" if it["value"] is None else f"{it['value']:.3g}{unit}"
+
+
+def _at(it: dict) -> str:
+    return f" at {it['t_s']:.2f} s" if it["t_s"] is not None else ""
+
+
+def _after_startup(it: dict) -> str:
+    if it.get("after_startup_nm") is None or it.get("after_startup_t_s") is None:
+        return ""
+    return f"; after start-up {it['after_startup_nm']:.3g} N m at {it['after_startup_t_s']:.2f} s"
 
 
 def text(block: dict) -> list[str]:
     """One line per item, for the CLI."""
-    return [_line(it, it["label"]) for it in block["items"]]
+    return [f"{it['label']}: {NA}" if it["verdict"] == NA else
+            f"{it['verdict'].upper()} {it['label']}: {_value(it)} (limit {it['limit']:g}){_at(it)}{_after_startup(it)}"
+            for it in block["items"]]
 
 
-def headline(block: dict) -> str:
-    """One line for the run report's title: the verdict and the failed items."""
-    failed = [_line(it, it["name"])[5:] for it in block["items"] if it["verdict"] == "fail"]
-    return f"driveline {block['verdict'].upper()}" + (": " + "; ".join(failed) if failed else "")
+def headline(block: dict, width: int = 150) -> str:
+    """The verdict and the failed items, wrapped at width, for the run report's title."""
+    failed = [f"{it['name']} {_value(it)} > {it['limit']:g}{_at(it)}" for it in block["items"]
+              if it["verdict"] == "fail"]
+    return textwrap.fill(f"driveline {block['verdict'].upper()}" + (": " + "; ".join(failed) if failed else ""),
+                         width)

@@ -184,10 +184,11 @@ def test_limits_file_unknown_key_and_bad_band(tmp_path):
         dv.init_block(np.zeros(dv.N_SLOTS), 0, 0.1, LIM)
 
 
-@pytest.mark.parametrize("name, na", [("ftp75", set()),
-                                      ("shift-quality", {"creep_at_stops"}),
-                                      ("locked-gear", {"creep_at_stops", "rollback_flat", "max_slip_mu1",
-                                                       "shift_hunting"})])
+@pytest.mark.parametrize("name, na", [
+    ("ftp75", set()),
+    ("shift-quality", {"startup_transient", "shift_hunting", "creep_at_stops"}),   # pedal step at 1 s, open loop
+    ("locked-gear", {"shift_hunting", "creep_at_stops", "rollback_flat", "max_slip_mu1"}),   # held outputs
+])
 def test_every_run_summary_has_the_block(name, na):
     """Closed loop, open loop, held outputs: all six items, the right ones not applicable, JSON-clean."""
     res = sim.simulate(scenario.load(name), duration_s=3.0)
@@ -196,5 +197,5 @@ def test_every_run_summary_has_the_block(name, na):
     items = {it["name"]: it for it in block["items"]}
     assert set(items) == {"shuffle_2_8hz", "startup_transient", "shift_hunting", "creep_at_stops",
                           "rollback_flat", "max_slip_mu1"}
-    assert {k for k, it in items.items() if it["verdict"] == dv.NA} >= na
+    assert {k for k, it in items.items() if it["verdict"] == dv.NA} == na
     assert block["verdict"] in ("pass", "fail")

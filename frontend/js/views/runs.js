@@ -112,7 +112,8 @@ function drivelineCard(d) {
       const dg = DIGITS[it.unit] ?? 2;
       const text = it.verdict === NA ? NA
         : `${it.verdict.toUpperCase()}: ${it.value == null ? "non-finite" : fmt(it.value, dg, it.unit)} (limit ${fmt(it.limit, dg, it.unit)})`
-          + (it.t_s != null ? ` at ${fmt(it.t_s, 2, "s")}` : "");
+          + (it.t_s != null ? ` at ${fmt(it.t_s, 2, "s")}` : "")
+          + (it.after_startup_t_s != null ? `; after start-up ${fmt(it.after_startup_nm, dg, it.unit)} at ${fmt(it.after_startup_t_s, 2, "s")}` : "");
       const cls = it.verdict === "pass" ? "good" : it.verdict === "fail" ? "bad" : "note";
       return kv(it.label, el("span", { class: cls, dataset: { item: it.name, verdict: it.verdict } }, text));
     }));
