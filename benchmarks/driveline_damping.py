@@ -6,8 +6,9 @@ Bench (observation 1): 3rd held, outputs held, lock-up closed. Three runs per sp
 pulse on with the input dyno inertia = the engine's (J_motor = J_e, eq. 2's compensation term then
 vanishes, so its delay cannot act).
 
-Road (observation 2, --road): the same pedal step at 27 km/h in 3rd on the road (no output hold), the
-tires in ROLL; the fit is of the same half-shaft torque sum.
+Road (observation 2, --road): the same pedal step on the road (no output hold), the tires in ROLL, in 3rd
+and 4th at two speeds each, pulse off and on; the fit is of the same half-shaft torque sum, set against the
+linear chain model (rt_worker/analysis/chain_model.py) of the same parameters.
 
     nice -n 10 .venv/bin/python benchmarks/driveline_damping.py [--road] [--json]
 """
@@ -18,14 +19,15 @@ import argparse
 import json
 import sys
 
-from rt_worker.analysis.damping_runs import bench_scenario, measure, road_scenario
+from rt_worker.analysis.damping_runs import bench_scenario, measure, road_point
 
 SPEEDS_RPM = (1150.0, 1250.0, 1600.0, 3000.0)
+ROAD_POINTS = ((3, 25.0), (3, 40.0), (4, 35.0), (4, 55.0))
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--road", action="store_true", help="also the ROLL-mode point at 27 km/h")
+    ap.add_argument("--road", action="store_true", help="also the road points (tires in ROLL)")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     rows = []
@@ -34,7 +36,8 @@ def main(argv=None) -> int:
                 (("off", False, False), ("on", True, False), ("jm_je", True, True))}
         rows.append({"speed_rpm": rpm, **runs})
         print(f"[damping] {rpm:.0f} rpm done", file=sys.stderr)
-    road = {k: measure(road_scenario(p)) for k, p in (("off", False), ("on", True))} if a.road else None
+    road = [{"gear": g, "speed_kmh": v, **{k: road_point(g, v, p) for k, p in (("off", False), ("on", True))}}
+            for g, v in ROAD_POINTS] if a.road else []
     if a.json:
         print(json.dumps({"bench": rows, "road": road}, indent=1))
         return 0
@@ -51,10 +54,16 @@ def main(argv=None) -> int:
         f"{r['jm_je']['zeta_logdec']:.4f}" for r in rows))
     print("fit r2 (off / on / J_m = J_e): " + "; ".join(
         f"{r['speed_rpm']:.0f}: {r['off']['r2']:.3f} / {r['on']['r2']:.3f} / {r['jm_je']['r2']:.3f}" for r in rows))
-    for k, r in (road or {}).items():
-        print(f"road, 27 km/h, 3rd, pulse {k}: zeta {r['zeta']:.4f} (log-dec {r['zeta_logdec']:.4f}), "
-              f"f {r['f_hz']:.2f} Hz, r2 {r['r2']:.3f}, {r['engine_rpm_mean']:.0f} rpm, tires "
-              f"{'ROLL' if r['tire_mode'] == 0.0 else 'SLIP at times'}, lock-up locked {r['locked']}")
+    if road:
+        print("\n| gear | speed | zeta chain model | zeta pulse off | zeta pulse on | f (Hz) chain / off / on | "
+              "engine speed | tires | lock-up locked |")
+        print("|---|---|---|---|---|---|---|---|---|")
+    for r in road:
+        off, on = r["off"], r["on"]
+        tires = "ROLL" if max(off["tire_mode"], on["tire_mode"]) == 0.0 else "SLIP at times"
+        print(f"| {r['gear']} | {off['speed_mps_mean'] * 3.6:.1f} km/h | {off['zeta_chain']:.3f} | {off['zeta']:.3f} | "
+              f"{on['zeta']:.3f} | {off['f_hz_chain']:.2f} / {off['f_hz']:.2f} / {on['f_hz']:.2f} | "
+              f"{off['engine_rpm_mean']:.0f} rpm | {tires} | {off['locked'] and on['locked']} |")
     return 0
 
 

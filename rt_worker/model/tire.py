@@ -1,8 +1,11 @@
 """Longitudinal tire: elastic band with relaxation length (DESIGN 3.4), valid at v = 0 and in reverse.
 
-Slip speed v_s = r_e w - v_x; band deflection du/dt = v_s - (|v_x|/sigma) u; the band's slip is u/sigma
-and the force F_x = F_z mu(u/sigma). At v_x = 0 the band is a pure spring, so slip stays defined and a
-stopped tire holds a force without creeping. mu(slip) is Burckhardt's curve; a road's peak mu selects
+Slip speed v_s = r_e w - v_x; band deflection du/dt = v_s - (max(|v_x|, |r_e w|)/sigma) u; the band's slip
+is u/sigma and the force F_x = F_z mu(u/sigma). In steady state u/sigma = v_s / max(|v_x|, |r_e w|): the
+slip Burckhardt's curves are defined on, (r w - v)/(r w) under traction and (r w - v)/v under braking
+(issue 13, obs. 9: relaxed at |v_x| alone, a wheel spinning at r w = 2 v read slip 1.0 instead of 0.5). At
+v_x = r_e w = 0 the band is a pure spring, so slip stays defined and a stopped tire holds a force without
+creeping. mu(slip) is Burckhardt's curve; a road's peak mu selects
 it by blending the two neighbouring reference surfaces (ice, snow, wet, dry), so a schedule of
 mu values gives the right curve shape (ice peaks at tiny slip, dry asphalt near 17 %).
 """
@@ -85,10 +88,30 @@ def initial_slope(p, peaks, mu_peak):
 
 
 @njit(cache=True, inline="always")
+def relaxation_rate(p, v_x, slip_speed):
+    """max(|v_x|, |r w|) / sigma [1/s], with r w = v_x + slip_speed."""
+    return max(abs(v_x), abs(v_x + slip_speed)) / p.relaxation_length_m
+
+
+@njit(cache=True, inline="always")
 def band_step(p, u, slip_speed, v_x, dt):
     """New band deflection; the relaxation term is implicit so it is stable at any speed."""
-    u = (u + dt * slip_speed) / (1.0 + dt * abs(v_x) / p.relaxation_length_m)
+    u = (u + dt * slip_speed) / (1.0 + dt * relaxation_rate(p, v_x, slip_speed))
     lim = p.slip_max * p.relaxation_length_m
+    return min(max(u, -lim), lim)
+
+
+@njit(cache=True, inline="always")
+def band_follow(p, peaks, u, force, f_z, mu_peak, slope, dt):
+    """New band deflection under a wheel whose inertia is lumped into the body (ROLL): the force F_x is set
+    by the wheel's moment balance, and the band takes it as F_z (mu(u/sigma) + d du/dt) = F_x. One backward
+    Euler step, the elastic part linearised with the initial stiffness F_z mu'(0)/sigma (`slope` = mu'(0)):
+    on the rising branch no slope is steeper, so the step is stable for any d >= 0 and its fixed point is
+    the exact inverse of the force law; the lag behind F_x is the tread's d sigma / mu'(0) (about 4 ms)."""
+    sigma = p.relaxation_length_m
+    fz = max(f_z, 1.0)
+    u = u + dt * (force - fz * mu(p, peaks, u / sigma, mu_peak)) / (fz * (p.damping_s_per_m + dt * slope / sigma))
+    lim = p.slip_max * sigma
     return min(max(u, -lim), lim)
 
 
@@ -100,32 +123,3 @@ def band_force(p, peaks, u, u_rate, f_z, mu_peak):
     f = f_z * (mu(p, peaks, u / p.relaxation_length_m, mu_peak) + p.damping_s_per_m * u_rate)
     lim = 1.05 * f_z * mu_peak
     return min(max(f, -lim), lim)
-
-
-@njit(cache=True, inline="always")
-def deflection_for_force(p, peaks, force, f_z, mu_peak):
-    """Inverse of the force law on its rising branch: the band state that carries `force` (a reset
-    from ROLL to SLIP keeps the force continuous). Bisection, no allocation."""
-    if f_z <= 0.0:
-        return 0.0
-    target = min(abs(force) / f_z, 0.999 * mu_peak)
-    lo = 0.0
-    hi = 1.0
-    # the rising branch ends at the peak; find it coarsely first
-    s_peak = 1.0
-    best = 0.0
-    for k in range(1, 41):
-        s = k / 40.0
-        m = mu(p, peaks, s, mu_peak)
-        if m > best:
-            best = m
-            s_peak = s
-    hi = s_peak
-    for _ in range(40):
-        mid = 0.5 * (lo + hi)
-        if mu(p, peaks, mid, mu_peak) < target:
-            lo = mid
-        else:
-            hi = mid
-    u = 0.5 * (lo + hi) * p.relaxation_length_m
-    return u if force >= 0.0 else -u

@@ -1,11 +1,17 @@
 """Vehicle body and wheels (DESIGN 3.4): two driven front wheels modelled separately, the rear axle
 lumped, each wheel a hybrid automaton with the paper's two modes.
 
-ROLL: kinematic, w = v/r_e, the wheel's inertia is lumped into the vehicle and F_x follows from the
-      constraint. No stiff tire dynamics, so it is cheap and exact at speed.
+ROLL: the wheel's inertia is lumped into the vehicle (it turns at about v/r_e) and F_x follows from the
+      wheel's moment balance; the band carries that force (tire.band_follow) and its kinematics give the
+      slip speed, so the wheel speed r_e w = v + du/dt + (max(|v|, |r_e w|)/sigma) u is not locked to the
+      body. The slip is what damps the driveline's shuffle mode (a car's ~0.05-0.15; locked, the
+      half-shafts alone gave 0.034, issue 13 obs. 2): the tire acts as the band's spring C_x/sigma in
+      series with the slip damper C_x/|v|. No stiff wheel-on-band dynamics (that mode, ~40 Hz, goes with
+      the wheel's own inertia), so it is cheap and exact at speed.
 SLIP: the wheel speed is a state, the elastic-band tire gives F_x. Used at low speed and whenever the
       force nears the friction limit (spin, lock).
-Guards have hysteresis; resets keep momentum (SLIP->ROLL) and force (ROLL->SLIP) continuous.
+Guards have hysteresis; the band state and the wheel speed carry over both ways, and SLIP->ROLL adds the
+wheel's angular momentum to the body's.
 
 Body: m dv/dt = sum F_x - (A + B|v|) sgn(v) - C v|v| - m g sin(theta), with the coastdown A/B/C as the
 road load and the front axle load shifted by the longitudinal acceleration.
@@ -61,7 +67,8 @@ W_FX = 3             # longitudinal force [N]
 W_SLIP = 4           # kinematic slip ratio [-]
 W_FZ = 5             # normal load [N]
 W_TBRAKE = 6         # brake torque [N m]
-N_WHEEL_STATE = 7
+W_VS = 7             # slip speed r_e w - v [m/s]
+N_WHEEL_STATE = 8
 # body state
 V_SPEED = 0          # [m/s]
 V_DIST = 1           # [m]
@@ -92,6 +99,7 @@ def initial_state(p, body, wheels, brakes, v0):
         wheels[i, W_U] = 0.0
         wheels[i, W_FX] = 0.0
         wheels[i, W_SLIP] = 0.0
+        wheels[i, W_VS] = 0.0
         brakes[i, brake.S_STUCK] = 0.0
         brakes[i, brake.S_PHI] = 0.0
 
@@ -128,7 +136,7 @@ def step(p, tp, peaks, bp, body, wheels, brakes, shaft_l_nm, shaft_r_nm, brake_d
             wheels[i, W_FX] = fx
             force += fx
         else:
-            t_b = brake.torque(bp, brakes[i], v / r, cap, dt)
+            t_b = brake.torque(bp, brakes[i], wheels[i, W_OMEGA], cap, dt)
             m_eff += j / (r * r)
             force += (t_drive - t_b) / r
         wheels[i, W_TBRAKE] = t_b
@@ -148,13 +156,16 @@ def step(p, tp, peaks, bp, body, wheels, brakes, shaft_l_nm, shaft_r_nm, brake_d
             # F_x = (T_drive - T_brake)/r - J a / r^2; [kg m^2][m/s^2]/[m^2] = N (issue 13, obs. 8)
             fx = (t_drive - wheels[i, W_TBRAKE]) / r - j * a / (r * r)
             wheels[i, W_FX] = fx
-            wheels[i, W_OMEGA] = v_new / r
-            # linear-region band state, so the state is near-continuous if the wheel leaves ROLL
-            slope = tire.initial_slope(tp, peaks, mu_pk)
-            wheels[i, W_U] = tp.relaxation_length_m * fx / max(fz * slope, 1.0)
+            # the band takes that force; its kinematics du/dt = v_s - rate u give the slip speed, the
+            # rate from last tick's wheel speed (band_step's inverse)
+            u_old = wheels[i, W_U]
+            wheels[i, W_U] = tire.band_follow(tp, peaks, u_old, fx, fz, mu_pk, tire.initial_slope(tp, peaks, mu_pk),
+                                              dt)
+            rate = tire.relaxation_rate(tp, v_new, r * wheels[i, W_OMEGA] - v_new)
+            wheels[i, W_VS] = (wheels[i, W_U] - u_old) / dt + rate * wheels[i, W_U]
+            wheels[i, W_OMEGA] = (v_new + wheels[i, W_VS]) / r
             if abs(v_new) < p.roll_to_slip_speed_mps or abs(fx) > p.roll_to_slip_force_share * mu_pk * fz:
                 wheels[i, W_MODE] = SLIP
-                wheels[i, W_U] = tire.deflection_for_force(tp, peaks, fx, fz, mu_pk)
         else:
             fx = wheels[i, W_FX]
             w = wheels[i, W_OMEGA]
@@ -169,11 +180,13 @@ def step(p, tp, peaks, bp, body, wheels, brakes, shaft_l_nm, shaft_r_nm, brake_d
                 v_new = (m_roll * v_new + j * w / r) / (m_roll + j / (r * r))
                 body[V_SPEED] = v_new
                 wheels[i, W_MODE] = ROLL
-                wheels[i, W_OMEGA] = v_new / r
-        w = wheels[i, W_OMEGA]
-        wheels[i, W_SLIP] = (r * w - v_new) / max(abs(r * w), abs(v_new), SLIP_SPEED_FLOOR)
-    # ROLL wheels follow the (possibly reset) body speed
+                wheels[i, W_VS] = 0.0
+    # ROLL wheels keep their slip speed on the (possibly reset) body speed
+    v_new = body[V_SPEED]
     for i in range(N_WHEELS):
         if wheels[i, W_MODE] == ROLL:
-            wheels[i, W_OMEGA] = body[V_SPEED] / r
-    return body[V_SPEED]
+            wheels[i, W_OMEGA] = (v_new + wheels[i, W_VS]) / r
+        w = wheels[i, W_OMEGA]
+        wheels[i, W_VS] = r * w - v_new
+        wheels[i, W_SLIP] = (r * w - v_new) / max(abs(r * w), abs(v_new), SLIP_SPEED_FLOOR)
+    return v_new
