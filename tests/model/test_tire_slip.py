@@ -46,9 +46,10 @@ def test_traced_slip_and_force_of_a_wheel_spinning_at_twice_road_speed():
     for _ in range(2000):        # 0.5 s, 20 relaxation times at max(|v|, |r w|)/sigma = 40 1/s
         body[vehicle.V_SPEED] = 5.0
         body[vehicle.V_ACCEL] = 0.0
-        wheels[0, vehicle.W_OMEGA] = 10.0 / r
-        vehicle.step(p.vehicle, p.tire, p.tire_peaks, p.brake, body, wheels, brakes, 0.0, 0.0, 0.0, dry, dry, dry,
-                     0.0, DT)
+        wheels[:2, vehicle.W_OMEGA] = 10.0 / r
+        t_hold = wheels[0, vehicle.W_FX] * r    # the torque that holds the wheel's speed against the tire
+        vehicle.step(p.vehicle, p.tire, p.tire_peaks, p.brake, body, wheels, brakes, t_hold, t_hold, 0.0, dry, dry,
+                     dry, 0.0, DT)
     assert wheels[0, vehicle.W_MODE] == vehicle.SLIP
     assert wheels[0, vehicle.W_SLIP] == pytest.approx(0.5, rel=0.01)
     assert wheels[0, vehicle.W_U] / p.tire.relaxation_length_m == pytest.approx(0.5, rel=0.01)
@@ -81,4 +82,5 @@ def test_roll_tire_slips_and_pulls_like_a_slip_wheel():
                                                     abs=1e-6)
     assert w_slip[0, vehicle.W_SLIP] > 0.003                     # a real traction slip, about F / C_x
     assert w_roll[0, vehicle.W_SLIP] == pytest.approx(w_slip[0, vehicle.W_SLIP], rel=0.02)
-    assert b_roll[vehicle.V_SPEED] == pytest.approx(b_slip[vehicle.V_SPEED], rel=1e-4)
+    # the same body motion; the SLIP wheels also store the slip's spin, J v_s / r^2 of momentum (5e-4 m/s)
+    assert b_roll[vehicle.V_SPEED] == pytest.approx(b_slip[vehicle.V_SPEED], abs=2e-3)
