@@ -180,7 +180,8 @@ def step(p, tp, peaks, bp, body, wheels, brakes, shaft_l_nm, shaft_r_nm, brake_d
                 v_new = (m_roll * v_new + j * w / r) / (m_roll + j / (r * r))
                 body[V_SPEED] = v_new
                 wheels[i, W_MODE] = ROLL
-                wheels[i, W_VS] = 0.0
+                # the wheel keeps its speed (the dyno setpoint stays continuous), the band its state
+                wheels[i, W_VS] = r * w - v_new
     # ROLL wheels keep their slip speed on the (possibly reset) body speed
     v_new = body[V_SPEED]
     for i in range(N_WHEELS):
