@@ -23,6 +23,10 @@ SPEC = ParamSpec("ecu", [
     Param("downshift_speed_kmh", "km/h", 0.0, 300.0, "downshift line g -> g-1 (rows g = 2..6)",
           (N_GEARS - 1, "same:shift_pedal")),
     Param("min_time_between_shifts_s", "s", 0.0, 10.0, "no new request sooner after a shift ended"),
+    Param("shift_pedal_filter_s", "s", 0.0, 5.0, "time constant of the pedal the shift lines are read at"),
+    Param("kickdown_pedal", "-", 0.0, 1.0, "a downshift at or above this pedal is a kick-down"),
+    Param("kickdown_pedal_rate_per_s", "1/s", 0.0, 100.0, "or with the pedal rising at least this fast"),
+    Param("kickdown_rate_filter_s", "s", 0.01, 1.0, "time constant of the pedal rate's filter"),
 ], __name__)
 
 CUT_SPEC = ParamSpec("torque_cut", [
@@ -58,7 +62,10 @@ S_CUT_DEPTH = 5      # depth chosen at the request [-]
 S_CUT_START = 6
 S_CUT_RAMP = 7
 S_CUT_NM = 8         # torque cut being applied [N m]
-N_STATE = 9
+S_PEDAL_F = 9        # pedal through the shift-map filter [-]
+S_PEDAL_LAST = 10    # last tick's pedal, for its rate [-]
+S_PEDAL_RATE = 11    # pedal rate, filtered like the pedal [1/s]
+N_STATE = 12
 
 
 @njit(cache=True, inline="always")
@@ -72,8 +79,23 @@ def idle_torque(p, x, speed_rpm, idle_rpm, dt):
 
 
 @njit(cache=True, inline="always")
+def is_kickdown(p, pedal, pedal_rate_per_s):
+    """A driver asking for more power now: pedal near the floor, or pressed fast."""
+    return pedal >= p.kickdown_pedal or pedal_rate_per_s >= p.kickdown_pedal_rate_per_s
+
+
+@njit(cache=True, inline="always")
 def shift_schedule(p, x, gear_now, speed_kmh, pedal, selector, shifting, dt):
-    """Gear request from the shift maps (selector D), held while the TCU shifts."""
+    """Gear request from the shift maps (selector D), held while the TCU shifts.
+
+    The lines are read at a filtered pedal: the driver's pedal moves with every shift (the torque hole, the
+    new ratio), and the raw pedal crossed the downshift line right after an upshift (5-6-5 hunting). After
+    a shift has ended no new request comes for min_time_between_shifts_s, except a kick-down (a downshift
+    the driver forces with the pedal, read at the raw pedal and its rate).
+    """
+    x[S_PEDAL_RATE] += dt / p.kickdown_rate_filter_s * ((pedal - x[S_PEDAL_LAST]) / dt - x[S_PEDAL_RATE])
+    x[S_PEDAL_LAST] = pedal
+    x[S_PEDAL_F] += dt / max(p.shift_pedal_filter_s, dt) * (pedal - x[S_PEDAL_F])
     if shifting:
         x[S_SINCE_SHIFT] = 0.0
     else:
@@ -88,13 +110,22 @@ def shift_schedule(p, x, gear_now, speed_kmh, pedal, selector, shifting, dt):
     if g < 1:
         x[S_GEAR_REQ] = 1.0
         return 1.0
-    if shifting or x[S_SINCE_SHIFT] < p.min_time_between_shifts_s:
+    if shifting:
         return x[S_GEAR_REQ]
+    settled = x[S_SINCE_SHIFT] >= p.min_time_between_shifts_s
+    pf = x[S_PEDAL_F]
     req = g
-    if g < N_GEARS and speed_kmh > interp(pedal, p.shift_pedal, p.upshift_speed_kmh[g - 1]):
+    if settled and g < N_GEARS and speed_kmh > interp(pf, p.shift_pedal, p.upshift_speed_kmh[g - 1]):
         req = g + 1
-    elif g > 1 and speed_kmh < interp(pedal, p.shift_pedal, p.downshift_speed_kmh[g - 2]):
+    elif settled and g > 1 and speed_kmh < interp(pf, p.shift_pedal, p.downshift_speed_kmh[g - 2]):
         req = g - 1
+    elif g > 1 and is_kickdown(p, pedal, x[S_PEDAL_RATE]) and \
+            speed_kmh < interp(pedal, p.shift_pedal, p.downshift_speed_kmh[g - 2]):
+        req = g - 1
+    elif not settled:
+        # hold the last request: just after a shift the gear on CAN can still be the old one for a frame,
+        # and asking for "the gear we are in" then was a request to shift back
+        return x[S_GEAR_REQ]
     x[S_GEAR_REQ] = float(req)
     return x[S_GEAR_REQ]
 

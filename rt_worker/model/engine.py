@@ -1,5 +1,10 @@
 """Mean-torque engine (DESIGN 3.1): steady-state map over speed and pedal, a 2nd-order lag for manifold
-filling and combustion delay, linear friction C_e*w, and the inertia compensation of paper eq. 2.
+filling and combustion delay, linear friction C_e*w, a rev limiter, and the inertia compensation of paper eq. 2.
+
+The map is a brake-torque map (full load and motoring): what the engine delivers at its flange in steady
+state, friction included, as catalogue curves are measured. The lag and eq. 2 work on the indicated torque
+T_i = T_map + C_e w, from which eq. 2 takes C_e w off again, so in steady state the shaft carries T_map
+(friction counted once).
 
 The torque pulse is not computed here: the RT model sends only the mean torque and the modulation
 factors; the pulse shapes live in the drive as crank-angle maps (torque_pulse.py, bench/input_dyno.py).
@@ -17,9 +22,11 @@ SPEC = ParamSpec("engine", [
     Param("lag_damping", "-", 0.3, 2.0, "zeta of the mean-torque 2nd-order lag"),
     Param("idle_speed_rpm", "rpm", 300.0, 1500.0, "idle speed target"),
     Param("redline_rpm", "rpm", 3000.0, 9000.0, "fuel cut above this speed"),
+    Param("rev_limit_hysteresis_rpm", "rpm", 10.0, 1000.0, "after a cut the fuel comes back below redline - this"),
     Param("map_speed_rpm", "rpm", 0.0, 10000.0, "breakpoints of the torque map", "n"),
-    Param("full_load_torque_nm", "N m", 0.0, 2000.0, "wide-open-throttle torque", "same:map_speed_rpm"),
-    Param("motoring_torque_nm", "N m", -500.0, 0.0, "closed-pedal (motoring) torque excluding C_e*w",
+    Param("full_load_torque_nm", "N m", 0.0, 2000.0, "wide-open-throttle brake torque (at the flange)",
+          "same:map_speed_rpm"),
+    Param("motoring_torque_nm", "N m", -500.0, 0.0, "closed-pedal (motoring) brake torque, friction included",
           "same:map_speed_rpm"),
     Param("pedal_progression", "-", 0.5, 3.0, "pedal curve exponent: torque share = pedal^k"),
     Param("displacement_l", "L", 0.5, 10.0, "swept volume, for documentation and the pulse model"),
@@ -38,7 +45,8 @@ def validate(p, source):
 # state layout
 S_TORQUE = 0        # mean indicated torque T_e after the lag [N m]
 S_TORQUE_RATE = 1   # its derivative [N m/s]
-N_STATE = 2
+S_FUEL_CUT = 2      # 1 while the rev limiter cuts the fuel
+N_STATE = 3
 
 RAD_S_PER_RPM = np.pi / 30.0
 
@@ -65,14 +73,32 @@ def interp(x, xp, fp):
 
 @njit(cache=True, inline="always")
 def map_torque(p, speed_rad_s, pedal):
-    """Steady-state torque T_map(w, pedal) [N m]; fuel cut above the redline."""
+    """Steady-state brake torque T_map(w, pedal) at the flange [N m]."""
     rpm = speed_rad_s / RAD_S_PER_RPM
     t_full = interp(rpm, p.map_speed_rpm, p.full_load_torque_nm)
     t_mot = interp(rpm, p.map_speed_rpm, p.motoring_torque_nm)
-    if rpm > p.redline_rpm or pedal <= 0.0:
+    if pedal <= 0.0:
         return t_mot
     share = min(pedal, 1.0) ** p.pedal_progression
     return t_mot + share * (t_full - t_mot)
+
+
+@njit(cache=True, inline="always")
+def indicated_torque(p, speed_rad_s, brake_torque_nm):
+    """Indicated torque T_i = T_brake + C_e w that makes brake_torque_nm at the flange in steady state."""
+    return brake_torque_nm + p.friction_nm_s_rad * speed_rad_s
+
+
+@njit(cache=True, inline="always")
+def fuel_cut(p, x, rpm):
+    """Rev limiter with hysteresis: the fuel goes off above the redline and comes back only below
+    redline - hysteresis. Without the band the cut toggled at the redline itself and the 2nd-order lag
+    turned that into a 5 Hz bounce of full-load and motoring torque."""
+    if rpm > p.redline_rpm:
+        x[S_FUEL_CUT] = 1.0
+    elif rpm < p.redline_rpm - p.rev_limit_hysteresis_rpm:
+        x[S_FUEL_CUT] = 0.0
+    return x[S_FUEL_CUT] > 0.5
 
 
 @njit(cache=True, inline="always")
@@ -87,7 +113,8 @@ def step(p, x, torque_request_nm, dt):
 
 @njit(cache=True, inline="always")
 def torque_setpoint(p, torque_mean_nm, speed_rad_s, shaft_torque_meas_nm, motor_inertia_kg_m2):
-    """Input-dyno mean torque setpoint, paper eq. 2, with a model-based causal dw/dt estimate.
+    """Input-dyno mean torque setpoint, paper eq. 2, with a model-based causal dw/dt estimate;
+    torque_mean_nm is the indicated torque T_e.
 
     dw/dt = (T_e - C_e w - T_shaft)/J_e is the acceleration the emulated engine would have. The dyno
     rotor (J_motor) sits on the same shaft, so commanding T_e - C_e w + (J_motor - J_e) dw/dt makes

@@ -137,7 +137,10 @@ def initial_state(mp, ms, prog, v0, w_engine, gear):
     ms.ecu[:] = 0.0
     ms.ecu[ecu.S_IDLE_INT] = mp.ecu.idle_torque_min_nm
     ms.ecu[ecu.S_GEAR_REQ] = gear
+    ms.ecu[ecu.S_SINCE_SHIFT] = mp.ecu.min_time_between_shifts_s   # a run starts settled in its gear
     ms.driver[:] = 0.0
+    if v0 == 0.0:   # a run at rest starts with the driver's foot on the brake (it builds at a limited rate)
+        ms.driver[driver.S_BRAKE] = mp.driver.hold_brake
     ms.misc[:] = 0.0
     ms.misc[M_PULSE_ON] = 1.0
     ms.misc[M_MU_L_SET] = np.nan
@@ -193,17 +196,17 @@ def step(mp, ms, prog, t, meas, rx, setp, tx, dt, stop_mps2):
     selector = step_value(prog.selector_t, prog.selector_v, t, 3.0)
     stopping = stop_mps2 > 0.0
     # driver
+    drive_n = (meas[bi.M_OUT_TORQUE_L] + meas[bi.M_OUT_TORQUE_R]) / vp.wheel_radius_m
     if stopping:
         if misc[M_STOPPING] == 0.0:
             misc[M_STOPPING] = 1.0
             ms.driver[driver.S_STOP_VREF] = v
         pedal = 0.0
-        drive_n = (meas[bi.M_OUT_TORQUE_L] + meas[bi.M_OUT_TORQUE_R]) / vp.wheel_radius_m
         brk = driver.stop_brake(mp.driver, vp, mp.brake, ms.driver, v, grade, drive_n, min(mu_l, mu_r), stop_mps2,
                                 dt)
         out[O_VREF] = driver.schedule_speed(t, prog.cyc_t, prog.cyc_v) if prog.closed_loop else np.nan
     elif prog.closed_loop:
-        pedal, brk = driver.control(mp.driver, ep, vp, mp.brake, ms.driver, t, v, grade, w_e,
+        pedal, brk = driver.control(mp.driver, ep, vp, mp.brake, ms.driver, t, v, grade, w_e, drive_n,
                                     prog.cyc_t, prog.cyc_v, dt)
         out[O_VREF] = driver.schedule_speed(t, prog.cyc_t, prog.cyc_v)
     else:
@@ -222,9 +225,12 @@ def step(mp, ms, prog, t, meas, rx, setp, tx, dt, stop_mps2):
         gear_req = rx[RX_TARGET]
         ms.ecu[ecu.S_GEAR_REQ] = gear_req
     t_idle = ecu.idle_torque(mp.ecu, ms.ecu, rpm, ep.idle_speed_rpm, dt)
-    t_req = max(engine.map_torque(ep, w_e, pedal), engine.map_torque(ep, w_e, 0.0) + t_idle)
-    if rpm > ep.redline_rpm:
-        t_req = engine.map_torque(ep, w_e, 0.0)
+    # the map is brake torque; the lag and eq. 2 carry the indicated torque (engine.py)
+    t_zero = engine.map_torque(ep, w_e, 0.0)
+    t_req_brake = max(engine.map_torque(ep, w_e, pedal), t_zero + t_idle)
+    if engine.fuel_cut(ep, ms.engine, rpm):
+        t_req_brake = t_zero
+    t_req = engine.indicated_torque(ep, w_e, t_req_brake)
     t_mean = engine.step(ep, ms.engine, t_req, dt)
     cut = ecu.torque_cut(mp.cut, ms.ecu, rx[RX_REQ], rx[RX_GEAR], rx[RX_TARGET], pedal, t_mean, dt)
     t_eff = t_mean - cut
@@ -242,10 +248,11 @@ def step(mp, ms, prog, t, meas, rx, setp, tx, dt, stop_mps2):
     # back; the maps' part is the pulse T_p scaled by J_m/J_e. Unscaled, the rotor spent the pulse on its
     # own larger inertia and the input shaft got (J_e + J_load)/(J_m + J_load) of the engine's (75 %).
     k_pulse = mp.motor_inertia_kg_m2 / ep.inertia_kg_m2
-    # combustion modulation at the load the engine now makes
-    t_zero = engine.map_torque(ep, w_e, 0.0)
+    # combustion modulation at the load the engine now makes (the map's share between motoring and full load,
+    # taken on brake torque like the map)
     t_full = engine.map_torque(ep, w_e, 1.0)
-    load = min(max((t_fired - t_zero) / max(t_full - t_zero, 1.0), 0.0), 1.0)
+    t_fired_brake = t_fired - ep.friction_nm_s_rad * w_e
+    load = min(max((t_fired_brake - t_zero) / max(t_full - t_zero, 1.0), 0.0), 1.0)
     pedal_eq = load ** (1.0 / ep.pedal_progression)
     for j in range(bi.N_KC_MAX):
         kc = 0.0

@@ -26,9 +26,8 @@ def test_converter_stall_speed_matches_k_curve(run):
     ep, cp = p.model.engine, p.bench.converter
     k0 = cp.k_factor_rpm_per_sqrt_nm[0]
 
-    def balance(rpm):  # engine net torque = pump torque at SR = 0
-        w = rpm * np.pi / 30
-        return engine.map_torque(ep, w, 1.0) - ep.friction_nm_s_rad * w - (rpm / k0) ** 2
+    def balance(rpm):  # engine brake torque (the map: friction is in it) = pump torque at SR = 0
+        return engine.map_torque(ep, rpm * np.pi / 30, 1.0) - (rpm / k0) ** 2
 
     predicted = brentq(balance, 1000, 5000)
     settled = tr["time_s"] > 4.0
