@@ -16,7 +16,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from rt_worker import safety
+from rt_worker import equilibrium, safety
 from rt_worker.analysis.cycle_validity import check_trace
 from rt_worker.analysis.shift_quality import shifts_detail
 from rt_worker.bench import gearbox as gb
@@ -266,7 +266,9 @@ class Simulation:
         self.buf.meas[bi.M_OUT_SPEED_R] = w_wheel
         self.buf.ecu_rx[side.RX_GEAR] = gear
         self.buf.ecu_rx[side.RX_TARGET] = gear
-        self.buf.acc[A_LAST_GEAR] = gear
+        equilibrium.settle(self, run_ticks, DT, v0, w_wheel)   # from this first guess to the start equilibrium
+        self.buf.acc[:] = make_buffers().acc
+        self.buf.acc[A_LAST_GEAR] = self.ps.tcu[tcu.S_GEAR]
         self.e0 = plant.stored_energy(bp, self.ps)
 
     def advance(self, n: int) -> None:
@@ -319,6 +321,7 @@ class Simulation:
                      "min_rpm": float(acc[A_IDLE_MIN_RPM]) if acc[A_STOPS] else None,
                      "max_rpm": float(acc[A_IDLE_MAX_RPM]) if acc[A_STOPS] else None},
             "max_accel_mps2": float(acc[A_MAX_ACCEL]),
+            "bench": {"input_torque_clipped_s": float(self.ps.x[plant.X_IN_CLIPPED_S])},
             "nonfinite": bool(acc[A_NONFINITE]),
             "final_gear": int(self.ps.tcu[tcu.S_GEAR]),
             "safety": self.safety_report(),

@@ -2,6 +2,7 @@ name: split-mu
 description: Launch with the left wheel on ice and the right on dry asphalt; the open differential limits both
 profile:
   pedal: [[0, 0], [1.0, 0], [1.3, 0.7], [8, 0.7]]
+  brake: [[0, 0.3], [1.0, 0.3], [1.1, 0]]
   selector: [[0, "D"]]
 schedules:
   mu_left: [[0, 0.08]]

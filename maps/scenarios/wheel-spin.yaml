@@ -2,7 +2,7 @@ name: wheel-spin
 description: Full-pedal launch on ice with incline changes; the front wheels spin (paper Fig. 7)
 profile:
   pedal: [[0, 0], [1.0, 0], [1.3, 1.0], [12, 1.0], [12.3, 0]]
-  brake: [[0, 0]]
+  brake: [[0, 0.3], [1.0, 0.3], [1.1, 0]]
   selector: [[0, "D"]]
 schedules:
   basis: time

@@ -46,6 +46,10 @@ SPEC = ParamSpec("gearbox", [
     Param("side_gear_inertia_kg_m2", "kg m^2", 0.001, 1.0, "each side gear and inner half-shaft end"),
     Param("turbine_drag_nm_s_rad", "N m s/rad", 0.0, 1.0, "spin loss on the turbine shaft"),
     Param("carrier_drag_nm_s_rad", "N m s/rad", 0.0, 1.0, "spin loss on the output"),
+    Param("mesh_efficiency", "-", 0.8, 1.0, "ratio path (gear set + final drive) efficiency at high load, "
+          "reverse then gears 1..6 (bench/losses.py)", 7),
+    Param("oil_pump_drag_nm", "N m", 0.0, 20.0, "oil pump drag, constant part a (on the input)"),
+    Param("oil_pump_drag_nm_s_rad", "N m s/rad", 0.0, 0.1, "oil pump drag, viscous part b"),
 ], __name__)
 
 
@@ -85,10 +89,21 @@ def inertias(p, motor_inertia, pump_inertia) -> np.ndarray:
 
 
 @njit(cache=True, inline="always")
+def _share(p, e):
+    return (p.mu_sliding + (p.mu_static - p.mu_sliding) * e) / p.mu_ref
+
+
+@njit(cache=True, inline="always")
+def friction_share(p, s):
+    """mu(s)/mu_ref: the share of its capacity a wet clutch carries at slip s (the TCU knows this curve)."""
+    return _share(p, np.exp(-abs(s) / p.mu_slip_speed_rad_s))
+
+
+@njit(cache=True, inline="always")
 def clutch_torque(p, cap, s):
     """(torque, d torque/d slip) of a wet clutch at slip s with capacity cap [N m]."""
     e = np.exp(-abs(s) / p.mu_slip_speed_rad_s)
-    m = (p.mu_sliding + (p.mu_static - p.mu_sliding) * e) / p.mu_ref
+    m = _share(p, e)
     dm = (p.mu_sliding - p.mu_static) * e / (p.mu_slip_speed_rad_s * p.mu_ref)  # d m / d|s|
     th = np.tanh(s / p.clutch_eps_rad_s)
     t = cap * m * th

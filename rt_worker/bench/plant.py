@@ -11,7 +11,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from rt_worker.bench import dynos, tcu
+from rt_worker.bench import dynos, losses, tcu
 from rt_worker.bench import gearbox as gb
 from rt_worker.bench import interface as bi
 from rt_worker.bench import torque_converter as tc
@@ -66,7 +66,12 @@ X_E_IN_SHAFT = 15      # input shaft torque meter x speed
 X_HS_L = 16            # half-shaft torques [N m]
 X_HS_R = 17
 X_T_SHAFT_IN = 18      # input torque meter, instantaneous
-N_X = 19
+X_METER_L = 19         # output dynos' torque meter signals (filtered half-shaft torque) [N m]
+X_METER_R = 20
+X_IN_CLIPPED_S = 21    # time the input drive's peak rating clipped the command [s]
+X_DELAY_L = 22         # output dynos' loop delay: shift registers of the meter signal (dynos.N_DELAY each) [N m]
+X_DELAY_R = X_DELAY_L + dynos.N_DELAY
+N_X = X_DELAY_R + dynos.N_DELAY
 
 
 def make_state() -> PlantState:
@@ -82,8 +87,8 @@ def stored_energy(bp, s):
     for i in range(s.q.shape[0]):
         e += 0.5 * bp.inertia[i] * s.q[i] * s.q[i]
     od = bp.output_dyno
-    e += 0.5 * od.halfshaft_stiffness_left_nm_rad * s.x[X_PHI_L] ** 2
-    e += 0.5 * od.halfshaft_stiffness_right_nm_rad * s.x[X_PHI_R] ** 2
+    e += 0.5 * od.halfshaft_stiffness_left_nm_rad * dynos.lash_twist(s.x[X_PHI_L], od.halfshaft_lash_rad) ** 2
+    e += 0.5 * od.halfshaft_stiffness_right_nm_rad * dynos.lash_twist(s.x[X_PHI_R], od.halfshaft_lash_rad) ** 2
     return e
 
 
@@ -115,6 +120,13 @@ def initial_state(bp, s, w_engine, w_wheel, gear, selector):
 
 
 @njit(cache=True, inline="always")
+def halfshaft(k, c, lash, phi, dw):
+    """(spring, damper) torque of a half-shaft [N m]: the damper acts only where the lash is closed."""
+    twist = dynos.lash_twist(phi, lash)
+    return k * twist, (c * dw if twist != 0.0 or lash <= 0.0 else 0.0)
+
+
+@njit(cache=True, inline="always")
 def step(bp, s, setp, tcu_rx, meas, tcu_tx, dt):
     """One tick of the bench: setpoints and the TCU's received CAN signals (ECU_TX order) in,
     measurements and the TCU's CAN signals (TCU_TX order) out."""
@@ -129,11 +141,24 @@ def step(bp, s, setp, tcu_rx, meas, tcu_tx, dt):
              tcu_rx[tcu.RX_GEAR_REQ], tcu_rx[tcu.RX_TORQUE], q[gb.Q_IN], q[gb.Q_T], q[gb.Q_C], dt)
     k_hyd = min(h / bp.tcu.hydraulic_lag_s, 1.0)
     k_sp = min(h / ip.setpoint_lag_s, 1.0) if ip.setpoint_lag_s > 0.0 else 1.0
-    rate_l = (setp[bi.SP_OUT_SPEED_L] - x[X_SET_L]) / dt
-    rate_r = (setp[bi.SP_OUT_SPEED_R] - x[X_SET_R]) / dt
     pulse_on = setp[bi.SP_IN_PULSE_ON] > 0.5
     cyl = int(setp[bi.SP_IN_PULSE_MAP])
     j_motor = ip.rotor_inertia_kg_m2
+    # once per tick, held over the sub-steps: the losses (losses.py) and, with a loop delay, the torque
+    # meter signal the output dynos' feed-forward uses (that of n ticks ago; else the live one per sub-step)
+    t_pump_drag = losses.pump_drag(gp, q[gb.Q_IN])
+    t_mesh = losses.mesh_loss(gp, bp.rows, s.elem_torque, q[gb.Q_C])
+    n_delay = min(int(od.loop_delay_s / dt + 0.5), dynos.N_DELAY)
+    ff_l = dynos.delayed(x, X_DELAY_L, n_delay, x[X_METER_L])
+    ff_r = dynos.delayed(x, X_DELAY_R, n_delay, x[X_METER_R])
+    k_meter = min(h / od.torque_meter_filter_s, 1.0) if od.torque_meter_filter_s > 0.0 else 1.0
+    rate_l = (setp[bi.SP_OUT_SPEED_L] - x[X_SET_L]) / dt
+    rate_r = (setp[bi.SP_OUT_SPEED_R] - x[X_SET_R]) / dt
+    k_l = od.halfshaft_stiffness_left_nm_rad
+    k_r = od.halfshaft_stiffness_right_nm_rad
+    c_l = od.halfshaft_damping_left_nm_s_rad
+    c_r = od.halfshaft_damping_right_nm_s_rad
+    lash = od.halfshaft_lash_rad
     mean_w_in = 0.0
     mean_t_in = 0.0
     mean_t_l = 0.0
@@ -155,28 +180,36 @@ def step(bp, s, setp, tcu_rx, meas, tcu_tx, dt):
             theta = x[X_THETA] + q[gb.Q_IN] * ip.map_playback_lead_s
             pulse = (map_value(bp.g_in, theta) * setp[bi.SP_IN_INERTIA_MOD]
                      + combustion_pulse(theta, setp, bi.SP_IN_KC, gc))
-        x[X_T_AIRGAP] = dynos.input_airgap(ip, x[X_T_AIRGAP], x[X_T_MEAN], pulse, q[gb.Q_IN], h)
+        x[X_T_AIRGAP], clipped = dynos.input_airgap(ip, x[X_T_AIRGAP], x[X_T_MEAN], pulse, q[gb.Q_IN], h)
+        x[X_IN_CLIPPED_S] += h * clipped
         t_pump, t_turb = tc.torques(bp.converter, q[gb.Q_IN], q[gb.Q_T])
         w_sl = q[gb.Q_C] + q[gb.Q_D]
         w_sr = q[gb.Q_C] - q[gb.Q_D]
         dw_l = w_sl - x[X_DYNO_W_L]
         dw_r = w_sr - x[X_DYNO_W_R]
-        t_l = od.halfshaft_stiffness_left_nm_rad * x[X_PHI_L] + od.halfshaft_damping_left_nm_s_rad * dw_l
-        t_r = od.halfshaft_stiffness_right_nm_rad * x[X_PHI_R] + od.halfshaft_damping_right_nm_s_rad * dw_r
+        ts_l, td_l = halfshaft(k_l, c_l, lash, x[X_PHI_L], dw_l)
+        ts_r, td_r = halfshaft(k_r, c_r, lash, x[X_PHI_R], dw_r)
+        t_l = ts_l + td_l
+        t_r = ts_r + td_r
         drag_t = gp.turbine_drag_nm_s_rad * q[gb.Q_T]
-        drag_c = gp.carrier_drag_nm_s_rad * q[gb.Q_C]
-        s.q_ext[gb.Q_IN] = x[X_T_AIRGAP] - t_pump
+        drag_c = gp.carrier_drag_nm_s_rad * q[gb.Q_C] + t_mesh
+        s.q_ext[gb.Q_IN] = x[X_T_AIRGAP] - t_pump - t_pump_drag
         s.q_ext[gb.Q_T] = t_turb - drag_t
         s.q_ext[gb.Q_C] = -t_l - t_r - drag_c
         s.q_ext[gb.Q_D] = -t_l + t_r
         w_in_old = q[gb.Q_IN]
         fric = gb.solve_step(gp, q, bp.inertia, bp.rows, s.cap, s.q_ext, h, s.mat, s.rhs, s.lin,
                              s.elem_torque)
-        # output dynos track the ramped setpoint, against the half-shaft torque
+        # output dynos track the ramped setpoint, against the half-shaft torque as their torque meters read it
+        x[X_METER_L] += (t_l - x[X_METER_L]) * k_meter
+        x[X_METER_R] += (t_r - x[X_METER_R]) * k_meter
+        if n_delay == 0:
+            ff_l = x[X_METER_L]
+            ff_r = x[X_METER_R]
         set_l = x[X_SET_L] + frac * (setp[bi.SP_OUT_SPEED_L] - x[X_SET_L])
         set_r = x[X_SET_R] + frac * (setp[bi.SP_OUT_SPEED_R] - x[X_SET_R])
-        tm_l, x[X_DYNO_I_L] = dynos.output_torque(od, x[X_DYNO_I_L], set_l, rate_l, x[X_DYNO_W_L], t_l, h)
-        tm_r, x[X_DYNO_I_R] = dynos.output_torque(od, x[X_DYNO_I_R], set_r, rate_r, x[X_DYNO_W_R], t_r, h)
+        tm_l, x[X_DYNO_I_L] = dynos.output_torque(od, x[X_DYNO_I_L], set_l, rate_l, x[X_DYNO_W_L], ff_l, h)
+        tm_r, x[X_DYNO_I_R] = dynos.output_torque(od, x[X_DYNO_I_R], set_r, rate_r, x[X_DYNO_W_R], ff_r, h)
         x[X_DYNO_W_L] += h * (t_l + tm_l) / od.rotor_inertia_kg_m2
         x[X_DYNO_W_R] += h * (t_r + tm_r) / od.rotor_inertia_kg_m2
         w_sl = q[gb.Q_C] + q[gb.Q_D]
@@ -194,9 +227,8 @@ def step(bp, s, setp, tcu_rx, meas, tcu_tx, dt):
         x[X_E_ABS_IN] += h * abs(t_shaft * w_in)
         x[X_E_OUT] += h * (t_l * x[X_DYNO_W_L] + t_r * x[X_DYNO_W_R])
         x[X_E_LOSS] += h * (fric + t_pump * w_in - t_turb * q[gb.Q_T] + drag_t * q[gb.Q_T]
-                            + drag_c * q[gb.Q_C] + od.halfshaft_damping_left_nm_s_rad * dw_l
-                            * (w_sl - x[X_DYNO_W_L]) + od.halfshaft_damping_right_nm_s_rad * dw_r
-                            * (w_sr - x[X_DYNO_W_R]))
+                            + drag_c * q[gb.Q_C] + t_pump_drag * w_in + td_l * (w_sl - x[X_DYNO_W_L])
+                            + td_r * (w_sr - x[X_DYNO_W_R]))
         mean_w_in += w_in
         mean_t_in += t_shaft
         mean_t_l += t_l

@@ -32,6 +32,8 @@ SPEC = ParamSpec("tcu", [
     Param("torque_phase_s", "s", 0.02, 2.0, "torque hand-over ramp"),
     Param("inertia_phase_target_s", "s", 0.05, 3.0, "aimed duration of the speed change"),
     Param("inertia_phase_timeout_s", "s", 0.2, 10.0, "speed change not done by then: close anyway"),
+    Param("pull_inertia_kg_m2", "kg m^2", 0.005, 5.0, "inertia the on-coming clutch slows in an upshift's inertia "
+          "phase: the turbine and, through the nearly coupled open converter, the pump and the engine"),
     Param("end_ramp_s", "s", 0.01, 2.0, "on-coming ramp to full capacity"),
     Param("hold_margin", "-", 1.0, 3.0, "off-going capacity over the torque it carries"),
     Param("oncoming_margin", "-", 0.8, 2.0, "on-coming capacity over the input torque"),
@@ -61,6 +63,7 @@ S_LOCKUP_CMD = 10   # lock-up apply ramp 0..1
 N_STATE = 11
 
 RPM = 30.0 / 3.141592653589793
+MIN_TO_GO_SHARE = 0.2   # inertia phase: the time to go the pull assumes never falls below this share of the target
 
 
 @njit(cache=True, inline="always")
@@ -170,8 +173,16 @@ def _shift(p, gp, x, cmd, cap, t_in, w_turbine, w_carrier, dt):
                 x[S_TIMER] = 0.0
     elif phase == 3.0:
         if up or not power_on:
-            pull = gp.turbine_inertia_kg_m2 * abs(slip_on) / p.inertia_phase_target_s
-            cmd[e_on] = min((p.oncoming_margin * abs(t_in) + pull) / cap_on, 1.0)
+            # time-to-go guidance: the decel that reaches synchronism at the target time from the slip now
+            # (J_t |slip| / target, as before, decays the slip exponentially with the target as time constant,
+            # 3 of them to the sync threshold, and J_t alone left out the engine and pump, which the open
+            # converter drags down with the turbine at SR ~ 0.95: a 1.0 s inertia phase for 0.35 s aimed at).
+            # The slip is measured, so a wrong torque estimate is corrected on the way; the floor bounds it.
+            to_go = max(p.inertia_phase_target_s - x[S_TIMER], MIN_TO_GO_SHARE * p.inertia_phase_target_s)
+            pull = p.pull_inertia_kg_m2 * abs(slip_on) / to_go
+            # the clutch carries mu(slip)/mu_ref of its capacity (less near synchronism): command for that
+            share = gb.friction_share(gp, slip_on)
+            cmd[e_on] = min((p.oncoming_margin * abs(t_in) + pull) / (cap_on * share), 1.0)
             if up and power_on:
                 x[S_REQ] = 1.0
                 x[S_LIMIT] = max(t_in, 0.0)
