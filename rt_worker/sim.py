@@ -329,13 +329,22 @@ class Simulation:
                      "min_rpm": float(acc[A_IDLE_MIN_RPM]) if acc[A_STOPS] else None,
                      "max_rpm": float(acc[A_IDLE_MAX_RPM]) if acc[A_STOPS] else None},
             "max_accel_mps2": float(acc[A_MAX_ACCEL]),
-            "bench": {"input_torque_clipped_s": float(self.ps.x[plant.X_IN_CLIPPED_S])},
+            "input_drive": self.input_drive_report(),
             "nonfinite": bool(acc[A_NONFINITE]),
             "final_gear": int(self.ps.tcu[tcu.S_GEAR]),
             "safety": self.safety_report(),
             # per shift: phases, output torque dip/overshoot, jerk, flare, tie-up, clutch energy (at the trace rate)
             "shifts_detail": shifts,
         }
+
+    def input_drive_report(self) -> dict:
+        """Time the input drive's peak torque rating clipped mean + pulse (the played pulse was not the
+        engine's then): a warning the summary carries, since nothing else in it would show it."""
+        clipped = float(self.ps.x[plant.X_IN_CLIPPED_S])
+        peak = self.params.bench.input_dyno.torque_peak_nm
+        warning = (f"input drive at its {peak:.0f} N m peak rating for {clipped:.3f} s: the torque pulse was clipped"
+                   if clipped > 0.0 else None)
+        return {"peak_clipped_s": clipped, "warning": warning}
 
     def energy_report(self) -> dict:
         """The plant's energy bookkeeping (only where the plant runs: a remote bench sends its own)."""

@@ -28,9 +28,11 @@ def test_input_drive_peak_rating_and_clipped_time(run):
     r = run("wheel-spin", 8.0)
     assert r.trace["engine_speed_rpm"].max() > 6000.0
     assert np.max(np.abs(r.trace["input_torque_airgap_nm"])) > ip.torque_max_nm   # the pulse passes
-    assert r.summary["bench"]["input_torque_clipped_s"] == 0.0     # the 1200 N m-only drive clipped ~4.3 s
+    assert r.summary["input_drive"]["peak_clipped_s"] == 0.0     # the 1200 N m-only drive clipped ~4.3 s
     clipped = run("wheel-spin", 8.0, (("input_dyno.torque_peak_nm", ip.torque_max_nm),))
-    assert clipped.summary["bench"]["input_torque_clipped_s"] > 1.0
+    assert clipped.summary["input_drive"]["peak_clipped_s"] > 1.0
+    assert r.summary["input_drive"]["warning"] is None
+    assert "clipped" in clipped.summary["input_drive"]["warning"]
     assert np.max(np.abs(clipped.trace["input_torque_airgap_nm"])) <= ip.torque_max_nm + 1e-9
 
 

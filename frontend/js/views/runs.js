@@ -94,7 +94,8 @@ function summaryCards(s) {
   const sf = s.teardown?.safety || s.safety || {};
   out.push(card("Safety", kv("safe stop", sf.safe_stop || "none"), kv("at rest", sf.at_rest ? "yes" : "no"),
     kv("trips", (sf.trips || []).map((x) => (typeof x === "string" ? x : `${String(x.level).toUpperCase()}: ${alarmText(x)}`)).join("; ") || "none"),
-    kv("distance", fmt(s.distance_km, 3, "km")), kv("energy balance error", fmt((s.energy_balance_error ?? NaN) * 100, 3, "%"))));
+    kv("distance", fmt(s.distance_km, 3, "km")), kv("energy balance error", fmt((s.energy_balance_error ?? NaN) * 100, 3, "%")),
+    kv("input drive at its peak rating", s.input_drive ? `${fmt(s.input_drive.peak_clipped_s, 3, "s")}${s.input_drive.warning ? " (pulse clipped)" : ""}` : "—")));
   return out;
 }
 
