@@ -19,17 +19,28 @@ SPEC = ParamSpec("brake", [
     Param("stick_speed_rad_s", "rad/s", 1e-3, 5.0, "enter stick below this wheel speed"),
     Param("stick_stiffness_nm_rad", "N m/rad", 1e2, 1e7, "k of the stuck brake"),
     Param("stick_damping_nm_s_rad", "N m s/rad", 0.0, 1e5, "b of the stuck brake"),
+    Param("pressure_lag_s", "s", 0.0, 0.5, "first-order lag of the brake capacity behind the demand (hydraulic "
+          "build-up and release)"),
 ], __name__)
 
 # per-wheel state layout
 S_STUCK = 0
 S_PHI = 1
-N_STATE = 2
+S_CAP = 2       # capacity now [N m], lagging the demand
+N_STATE = 3
 
 
 @njit(cache=True, inline="always")
 def torque(p, x, w, cap_nm, dt):
-    """Brake torque opposing wheel speed w [rad/s] at capacity cap_nm; advances the stick state."""
+    """Brake torque opposing wheel speed w [rad/s] at demanded capacity cap_nm; advances the pressure and
+    stick states. The capacity follows the demand through the hydraulics' first-order lag: a brake torque
+    that stepped in one tick (a safe stop's brake, a driver's stab) made a tire in ROLL, whose wheel inertia is
+    lumped into the body, take the force step through its tread damper alone, a slip speed of
+    dF/(F_z d) for a tick (slip 0.24 at an e-stop from 20 km/h); a real wheel's inertia and brake lines ramp it."""
+    if p.pressure_lag_s > 0.0:
+        c = x[S_CAP] + (cap_nm - x[S_CAP]) * min(dt / p.pressure_lag_s, 1.0)
+        cap_nm = c if c > 1e-6 else 0.0   # flush the decay's subnormal tail (they cost ~100x per operation)
+    x[S_CAP] = cap_nm
     if cap_nm <= 0.0:
         x[S_STUCK] = 0.0
         return 0.0

@@ -9,7 +9,7 @@ import numpy as np
 from numba import njit
 
 from rt_worker.bench import interface as bi
-from rt_worker.model import driver, ecu, engine, vehicle
+from rt_worker.model import brake, driver, ecu, engine, vehicle
 from rt_worker.model.can_link import ECU_TX, TCU_TX
 from rt_worker.model.engine import RAD_S_PER_RPM, interp
 from rt_worker.model.torque_pulse import kc_lookup
@@ -103,7 +103,7 @@ N_OUT = 11
 def make_state() -> ModelState:
     return ModelState(np.zeros(engine.N_STATE), np.zeros(ecu.N_STATE), np.zeros(driver.N_STATE),
                       np.zeros(vehicle.N_BODY_STATE), np.zeros((vehicle.N_WHEELS, vehicle.N_WHEEL_STATE)),
-                      np.zeros((vehicle.N_WHEELS, 2)), _misc(), np.zeros(N_OUT))
+                      np.zeros((vehicle.N_WHEELS, brake.N_STATE)), _misc(), np.zeros(N_OUT))
 
 
 def _misc() -> np.ndarray:

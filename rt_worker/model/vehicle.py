@@ -102,6 +102,7 @@ def initial_state(p, body, wheels, brakes, v0):
         wheels[i, W_VS] = 0.0
         brakes[i, brake.S_STUCK] = 0.0
         brakes[i, brake.S_PHI] = 0.0
+        brakes[i, brake.S_CAP] = 0.0
 
 
 @njit(cache=True, inline="always")

@@ -96,4 +96,6 @@ def test_rev_limiter_in_neutral_swings_through_the_band():
     assert ep.redline_rpm - band - 300 < smooth.min() < ep.redline_rpm - 0.8 * band
     mid = ep.redline_rpm - 0.5 * band
     cycles = np.count_nonzero((smooth[:-1] <= mid) & (smooth[1:] > mid))
-    assert 1 <= cycles <= 12, cycles   # in 3 s (10 measured)
+    # in 3 s: 10 measured before the pump drag (obs. 7) loaded the engine in N, 14 after (the swing's rate is set
+    # by the band and how fast the engine falls through it)
+    assert 1 <= cycles <= 20, cycles
