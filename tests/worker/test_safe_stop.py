@@ -27,7 +27,7 @@ def estops():
 @pytest.mark.parametrize("case", safe_stop.CASES, ids=lambda c: c.name)
 def test_estop_stays_within_its_bounds_and_ends_at_measured_rest(estops, case):
     m = estops[case.name]
-    assert m["vehicle_kmh_at_press"] >= case.speed_kmh - 0.1   # pressed on the row that reached it; the next may be a hair lower
+    assert m["vehicle_kmh_at_press"] >= case.speed_kmh - 0.1   # the row after the one that reached it
     assert m["decel_max_rad_s2"] <= 1.02 * m["decel_limit_rad_s2"]         # from the measured speeds, 10 ms windows
     assert m["decel_max_rad_s2"] >= 0.9 * m["decel_limit_rad_s2"]          # ... and a stop, not a coast-down
     assert m["halfshaft_max_nm"] < m["halfshaft_limit_nm"]
