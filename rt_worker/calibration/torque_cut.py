@@ -91,7 +91,10 @@ class CostWeights:
 @dataclass(frozen=True)
 class SearchSettings:
     depth_grid: tuple = (0.15, 0.3, 0.5, 0.7, 0.9)
-    start_grid: tuple = (0.0,)
+    start_grid: tuple = (0.0, 0.05)          # the TCU asks at the inertia phase's start, where its pull
+                                              # rises: a cut later than that shows as a torque hump; 0.05 in
+                                              # the grid lets the search see that (with (0.0,) alone and a
+                                              # clamp at 0 it could only ever report 0.000)
     ramp_grid: tuple = (0.05, 0.15, 0.3, 0.6)
     steps: tuple = (0.08, 0.04, 0.08)         # first compass steps (depth, start s, ramp-out s)
     min_steps: tuple = (0.01, 0.005, 0.01)    # stop once every step is below these
