@@ -216,23 +216,20 @@ def _enter_inertia(p, x, slip, t_in, up, power_on):
     x[S_PHASE] = 3.0
     x[S_TIMER] = 0.0
     x[S_SLIP0] = abs(slip)
-    if up and power_on:
-        t_type, t_r, t_l = p.inertia_phase_target_s, p.inertia_rise_up_s, p.inertia_landing_up_s
-    elif up:
-        t_type = p.inertia_phase_target_s
-        t_r, t_l = 0.5 * t_type, 0.5 * t_type
-    else:
-        t_type = p.inertia_phase_power_down_s if power_on else p.inertia_phase_coast_down_s
-        t_r, t_l = 0.5 * t_type, 0.5 * t_type
     pull_max = max(p.pull_share_max * abs(t_in), p.pull_min_nm)
-    big_t = max(t_type, 0.5 * (t_r + t_l) + p.pull_inertia_kg_m2 * abs(slip) / pull_max)
+    if up and power_on:   # rise and landing fixed (the ECU's cut ramps out over the landing)
+        t_r, t_l = p.inertia_rise_up_s, p.inertia_landing_up_s
+        big_t = max(p.inertia_phase_target_s, 0.5 * (t_r + t_l) + p.pull_inertia_kg_m2 * abs(slip) / pull_max)
+    else:                 # a triangle: A = 2 s0 / T
+        t_type = p.inertia_phase_target_s if up else (
+            p.inertia_phase_power_down_s if power_on else p.inertia_phase_coast_down_s)
+        big_t = max(t_type, 2.0 * p.pull_inertia_kg_m2 * abs(slip) / pull_max)
     big_t = min(big_t, 0.8 * p.inertia_phase_timeout_s)
-    k = big_t / t_type            # a longer phase keeps the profile's shape
-    if t_r + t_l > t_type:
-        k = big_t / (t_r + t_l)
+    if not (up and power_on):
+        t_r, t_l = 0.5 * big_t, 0.5 * big_t
     x[S_T_INERTIA] = big_t
-    x[S_RISE] = max(t_r * k, 1e-3)
-    x[S_LAND] = max(t_l * k, 1e-3)
+    x[S_RISE] = max(t_r, 1e-3)
+    x[S_LAND] = max(t_l, 1e-3)
 
 
 @njit(cache=True, inline="always")
