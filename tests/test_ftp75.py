@@ -32,3 +32,15 @@ def test_determinism_identical_traces():
     b = sim.simulate(sc, duration_s=12.0).trace
     assert a.tobytes() == b.tobytes()
     assert np.ptp(a["gear"]) > 0   # something happened
+
+
+def test_ftp75_driveline_block_passes_with_shift_transients_in_the_band(run):
+    """Issue 13's must-show: every item of the driveline validity block passes on FTP-75, in particular the
+    half-shafts' 2-8 Hz band peak <= 100 N m anywhere (the shifts were its 77 events above 80 N m: 233 N m at
+    the 5->4 coast downshifts, 146 at 1->2), and the cycle still has no EPA violation."""
+    s = run("ftp75").summary
+    items = {i["name"]: i for i in s["driveline"]["items"]}
+    assert items["shuffle_2_8hz"]["value"] <= items["shuffle_2_8hz"]["limit"] == 100.0
+    assert all(i["verdict"] == "pass" for i in items.values()), [i for i in items.values() if i["verdict"] != "pass"]
+    assert s["driveline"]["verdict"] == "pass"
+    assert s["cycle"]["violations"] == 0
