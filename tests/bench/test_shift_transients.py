@@ -56,7 +56,6 @@ def test_power_on_upshift_cut_on_at_the_inertia_phase_and_out_over_the_landing(r
     r = run("shift-quality", 18.0)
     tr = r.trace
     t = tr["time_s"]
-    p = paramset.load().bench.tcu
     first = [s for s in r.summary["shifts_detail"] if s["kind"] == "up" and s["complete"]][0]
     assert (first["from"], first["to"]) == (1, 2)
     i3 = np.flatnonzero(tr["shift_phase"] == 3)
@@ -65,7 +64,8 @@ def test_power_on_upshift_cut_on_at_the_inertia_phase_and_out_over_the_landing(r
     on = np.flatnonzero((tr["torque_cut_nm"] > 0.0) & (t >= first["t_start_s"]))
     assert t3 <= t[on[0]] <= t3 + 0.02
     req = np.flatnonzero((tr["torque_reduction_request"] > 0.5) & (t >= t3) & (t <= t4 + 0.1))
-    assert t[req[-1]] < t4 - 0.5 * p.inertia_landing_up_s
+    # dropped at the landing's start: before synchronism (the slip reaches sync_rpm a little before T)
+    assert t3 + 0.5 * (t4 - t3) < t[req[-1]] < t4 - 0.01
     win = (t >= t3) & (t <= t4)
     depth = np.max(tr["torque_cut_nm"][win] / np.maximum(tr["engine_torque_mean_nm"][win], 1.0))
     # the TCU's pull is at most pull_share_max of the turbine torque, which the cut (on the engine's, times the
