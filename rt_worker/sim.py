@@ -138,7 +138,7 @@ def accumulate(acc, row, dt):
             acc[A_DOWN] += 1.0
         acc[A_LAST_GEAR] = g
     if g >= 1.0:
-        bit = 2.0 ** (g - 1.0)
+        bit = float(1 << (int(g) - 1))   # 2^(g-1) without a pow call
         if (acc[A_GEARS_SEEN] // bit) % 2.0 == 0.0:
             acc[A_GEARS_SEEN] += bit
     # idle check at stops: car at rest on a zero schedule

@@ -13,10 +13,12 @@ eases off near zero (a soft stop: the brake does not lock the wheels at 1 km/h a
 the car back), then holds it with the hold brake. Like a foot, the brake moves at a limited rate.
 """
 
+import math
+
 from numba import njit
 
 from rt_worker.model import engine, vehicle
-from rt_worker.model.engine import interp
+from rt_worker.model.engine import interp_near
 from rt_worker.params import Param, ParamSpec
 
 SPEC = ParamSpec("driver", [
@@ -41,7 +43,10 @@ S_STOPPING = 2      # at a stop of the schedule: 1 while the driver brings the c
 S_BRAKE = 3         # brake demand last tick [-]
 S_PEDAL = 4         # pedal last tick [-]
 S_COAST_N = 5       # felt coast force [N]
-N_STATE = 6
+S_CUR_NOW = 6       # schedule cursors (interp_near hints): the cycle's index at t, t + preview, t + lead
+S_CUR_AHEAD = 7
+S_CUR_LEAD = 8
+N_STATE = 9
 
 # below this share of stop_ease_mps the ramp ends at 0 (its tail is exponential)
 RAMP_END_SHARE = 0.05
@@ -52,17 +57,20 @@ STOP_MU_SHARE = 0.5
 
 
 @njit(cache=True, inline="always")
-def schedule_speed(t_s, cyc_t, cyc_v):
+def schedule_speed(t_s, cyc_t, cyc_v, x, cursor):
+    """The cycle's speed at t_s; x[cursor] keeps the index found, so the next tick's search is a step."""
     if cyc_t.shape[0] == 0 or t_s > cyc_t[cyc_t.shape[0] - 1]:
         return 0.0
-    return interp(t_s, cyc_t, cyc_v)
+    v, lo = interp_near(t_s, cyc_t, cyc_v, int(x[cursor]))
+    x[cursor] = lo
+    return v
 
 
 @njit(cache=True, inline="always")
 def control(p, ep, vp, bp_brake, x, t_s, v, grade, w_engine, drive_n, cyc_t, cyc_v, dt):
     """(pedal 0..1, brake 0..1) to follow the schedule; drive_n is the half-shafts' measured force [N]."""
-    v_now = schedule_speed(t_s, cyc_t, cyc_v)
-    v_ahead = schedule_speed(t_s + p.preview_s, cyc_t, cyc_v)
+    v_now = schedule_speed(t_s, cyc_t, cyc_v, x, S_CUR_NOW)
+    v_ahead = schedule_speed(t_s + p.preview_s, cyc_t, cyc_v, x, S_CUR_AHEAD)
     r = vp.wheel_radius_m
     # overall ratio engine/wheel; at launch the converter multiplies, so take a fixed estimate
     ratio = p.launch_ratio if v < 1.0 else min(max(w_engine * r / v, 1.0), p.launch_ratio)
@@ -90,19 +98,18 @@ def control(p, ep, vp, bp_brake, x, t_s, v, grade, w_engine, drive_n, cyc_t, cyc
         x[S_STOPPING] = 0.0
         m_eff = vp.mass_kg + (2.0 * vp.front_wheel_inertia_kg_m2 + vp.rear_axle_inertia_kg_m2) / (r * r)
         a_ff = (v_ahead - v_now) / p.preview_s
-        theta_load = vp.mass_kg * vehicle.G * grade / (1.0 + grade * grade) ** 0.5
+        theta_load = vp.mass_kg * vehicle.G * grade / math.sqrt(1.0 + grade * grade)
         f_ff = m_eff * a_ff + vehicle.road_load(vp, v_now) + theta_load
-        err = schedule_speed(t_s + p.lead_s, cyc_t, cyc_v) - v
+        err = schedule_speed(t_s + p.lead_s, cyc_t, cyc_v, x, S_CUR_LEAD) - v
         f = f_ff + p.kp_n_per_mps * err + x[S_INTEGRAL]
         saturated = False
         if f > f_coast + p.deadband_n:
             t_need = f * r / ratio
-            t_full = engine.map_torque(ep, w_est, 1.0)
-            t_zero = engine.map_torque(ep, w_est, 0.0)
+            t_zero, t_full = engine.map_bounds(ep, w_est)
             share = (t_need - t_zero) / max(t_full - t_zero, 1.0)
             if share >= 1.0:
                 saturated = True
-            pedal = min(max(share, 0.0), 1.0) ** (1.0 / ep.pedal_progression)
+            pedal = engine.share_pedal(ep, min(max(share, 0.0), 1.0))
         elif f < f_coast - p.deadband_n:
             brake = (f_coast - f) / brake_full_n(vp, bp_brake)
             if brake >= 1.0:
@@ -135,7 +142,7 @@ def ramp_brake(p, vp, bp_brake, x, v, grade, drive_n, a_max, v_ease, dt):
     x[S_STOP_VREF] = vr if x[S_STOP_VREF] >= 0.0 else -vr
     r = vp.wheel_radius_m
     m_eff = vp.mass_kg + (2.0 * vp.front_wheel_inertia_kg_m2 + vp.rear_axle_inertia_kg_m2) / (r * r)
-    theta_load = vp.mass_kg * vehicle.G * grade / (1.0 + grade * grade) ** 0.5
+    theta_load = vp.mass_kg * vehicle.G * grade / math.sqrt(1.0 + grade * grade)
     sgn = 1.0 if v >= 0.0 else -1.0
     f = m_eff * a + sgn * (drive_n - vehicle.road_load(vp, v) - theta_load) + p.kp_n_per_mps * (abs(v) - vr)
     brake = min(max(f / brake_full_n(vp, bp_brake), 0.0), 1.0)

@@ -59,28 +59,81 @@ def interp(x, xp, fp):
         return fp[0]
     if x >= xp[n - 1]:
         return fp[n - 1]
+    lo = lower_index(x, xp)
+    w = (x - xp[lo]) / (xp[lo + 1] - xp[lo])
+    return fp[lo] + w * (fp[lo + 1] - fp[lo])
+
+
+@njit(cache=True, inline="always")
+def lower_index(x, xp):
+    """i with xp[i] <= x < xp[i + 1], for xp[0] < x < xp[-1] (binary search)."""
     lo = 0
-    hi = n - 1
+    hi = xp.shape[0] - 1
     while hi - lo > 1:
         mid = (lo + hi) >> 1
         if xp[mid] <= x:
             lo = mid
         else:
             hi = mid
-    w = (x - xp[lo]) / (xp[hi] - xp[lo])
-    return fp[lo] + w * (fp[hi] - fp[lo])
+    return lo
+
+
+@njit(cache=True, inline="always")
+def interp_near(x, xp, fp, hint):
+    """interp, its bracket walked from `hint` (the lower index the last call returned): O(1) where x
+    moves little between calls (a drive cycle's time, tick by tick), the same value as interp.
+    Returns (value, lower index)."""
+    n = xp.shape[0]
+    if x <= xp[0]:
+        return fp[0], 0
+    if x >= xp[n - 1]:
+        return fp[n - 1], n - 2
+    lo = min(max(hint, 0), n - 2)
+    while xp[lo + 1] <= x:
+        lo += 1
+    while xp[lo] > x:
+        lo -= 1
+    w = (x - xp[lo]) / (xp[lo + 1] - xp[lo])
+    return fp[lo] + w * (fp[lo + 1] - fp[lo]), lo
+
+
+@njit(cache=True, inline="always")
+def map_bounds(p, speed_rad_s):
+    """(closed-pedal, full-pedal) brake torque of the map at this speed [N m], one grid search for both."""
+    rpm = speed_rad_s / RAD_S_PER_RPM
+    xp = p.map_speed_rpm
+    n = xp.shape[0]
+    if rpm <= xp[0]:
+        return p.motoring_torque_nm[0], p.full_load_torque_nm[0]
+    if rpm >= xp[n - 1]:
+        return p.motoring_torque_nm[n - 1], p.full_load_torque_nm[n - 1]
+    lo = lower_index(rpm, xp)
+    w = (rpm - xp[lo]) / (xp[lo + 1] - xp[lo])
+    t_mot = p.motoring_torque_nm[lo] + w * (p.motoring_torque_nm[lo + 1] - p.motoring_torque_nm[lo])
+    t_full = p.full_load_torque_nm[lo] + w * (p.full_load_torque_nm[lo + 1] - p.full_load_torque_nm[lo])
+    return t_mot, t_full
+
+
+@njit(cache=True, inline="always")
+def pedal_share(p, pedal):
+    """Share of the map's torque span the pedal asks for, pedal^k (no pow call at k = 1)."""
+    if pedal <= 0.0:
+        return 0.0
+    x = min(pedal, 1.0)
+    return x if p.pedal_progression == 1.0 else x ** p.pedal_progression
+
+
+@njit(cache=True, inline="always")
+def share_pedal(p, share):
+    """The pedal that asks for a share 0..1 of the span: share^(1/k), pedal_share's inverse."""
+    return share if p.pedal_progression == 1.0 else share ** (1.0 / p.pedal_progression)
 
 
 @njit(cache=True, inline="always")
 def map_torque(p, speed_rad_s, pedal):
     """Steady-state brake torque T_map(w, pedal) at the flange [N m]."""
-    rpm = speed_rad_s / RAD_S_PER_RPM
-    t_full = interp(rpm, p.map_speed_rpm, p.full_load_torque_nm)
-    t_mot = interp(rpm, p.map_speed_rpm, p.motoring_torque_nm)
-    if pedal <= 0.0:
-        return t_mot
-    share = min(pedal, 1.0) ** p.pedal_progression
-    return t_mot + share * (t_full - t_mot)
+    t_mot, t_full = map_bounds(p, speed_rad_s)
+    return t_mot + pedal_share(p, pedal) * (t_full - t_mot)
 
 
 @njit(cache=True, inline="always")

@@ -12,7 +12,7 @@ from rt_worker.bench import interface as bi
 from rt_worker.model import driver, ecu, engine, vehicle
 from rt_worker.model.can_link import ECU_TX, TCU_TX
 from rt_worker.model.engine import RAD_S_PER_RPM, interp
-from rt_worker.model.torque_pulse import kc_lookup
+from rt_worker.model.torque_pulse import kc_bracket, kc_value
 from rt_worker.safety import all_finite
 
 # CAN signal positions (the order is the DBC contract in can_link.py)
@@ -204,11 +204,12 @@ def step(mp, ms, prog, t, meas, rx, setp, tx, dt, stop_mps2):
         pedal = 0.0
         brk = driver.stop_brake(mp.driver, vp, mp.brake, ms.driver, v, grade, drive_n, min(mu_l, mu_r), stop_mps2,
                                 dt)
-        out[O_VREF] = driver.schedule_speed(t, prog.cyc_t, prog.cyc_v) if prog.closed_loop else np.nan
+        out[O_VREF] = driver.schedule_speed(t, prog.cyc_t, prog.cyc_v, ms.driver, driver.S_CUR_NOW) \
+            if prog.closed_loop else np.nan
     elif prog.closed_loop:
         pedal, brk = driver.control(mp.driver, ep, vp, mp.brake, ms.driver, t, v, grade, w_e, drive_n,
                                     prog.cyc_t, prog.cyc_v, dt)
-        out[O_VREF] = driver.schedule_speed(t, prog.cyc_t, prog.cyc_v)
+        out[O_VREF] = driver.schedule_speed(t, prog.cyc_t, prog.cyc_v, ms.driver, driver.S_CUR_NOW)
     else:
         pedal = schedule_value(prog.pedal_t, prog.pedal_v, t, 0.0)
         brk = schedule_value(prog.brake_t, prog.brake_v, t, 0.0)
@@ -226,8 +227,8 @@ def step(mp, ms, prog, t, meas, rx, setp, tx, dt, stop_mps2):
         ms.ecu[ecu.S_GEAR_REQ] = gear_req
     t_idle = ecu.idle_torque(mp.ecu, ms.ecu, rpm, ep.idle_speed_rpm, dt)
     # the map is brake torque; the lag and eq. 2 carry the indicated torque (engine.py)
-    t_zero = engine.map_torque(ep, w_e, 0.0)
-    t_req_brake = max(engine.map_torque(ep, w_e, pedal), t_zero + t_idle)
+    t_zero, t_full = engine.map_bounds(ep, w_e)   # the map at closed and full pedal, at this speed
+    t_req_brake = max(t_zero + engine.pedal_share(ep, pedal) * (t_full - t_zero), t_zero + t_idle)
     if engine.fuel_cut(ep, ms.engine, rpm):
         t_req_brake = t_zero
     t_req = engine.indicated_torque(ep, w_e, t_req_brake)
@@ -250,15 +251,14 @@ def step(mp, ms, prog, t, meas, rx, setp, tx, dt, stop_mps2):
     k_pulse = mp.motor_inertia_kg_m2 / ep.inertia_kg_m2
     # combustion modulation at the load the engine now makes (the map's share between motoring and full load,
     # taken on brake torque like the map)
-    t_full = engine.map_torque(ep, w_e, 1.0)
     t_fired_brake = t_fired - ep.friction_nm_s_rad * w_e
     load = min(max((t_fired_brake - t_zero) / max(t_full - t_zero, 1.0), 0.0), 1.0)
-    pedal_eq = load ** (1.0 / ep.pedal_progression)
-    for j in range(bi.N_KC_MAX):
+    i, wi, j, wj = kc_bracket(rpm, engine.share_pedal(ep, load), mp.kc_speed_rpm, mp.kc_pedal)
+    for b in range(bi.N_KC_MAX):
         kc = 0.0
-        if j < mp.kc_table.shape[0] and w_e > 10.0:
-            kc = kc_lookup(rpm, pedal_eq, mp.kc_speed_rpm, mp.kc_pedal, mp.kc_table[j])
-        setp[bi.SP_IN_KC + j] = k_pulse * kc
+        if b < mp.kc_table.shape[0] and w_e > 10.0:
+            kc = kc_value(mp.kc_table[b], i, wi, j, wj)
+        setp[bi.SP_IN_KC + b] = k_pulse * kc
     setp[bi.SP_IN_TORQUE_MEAN_NM] = t_set
     setp[bi.SP_IN_INERTIA_MOD] = k_pulse * w_e * w_e
     setp[bi.SP_IN_PULSE_MAP] = misfire

@@ -115,10 +115,24 @@ def _bracket(grid, v):
 
 
 @njit(cache=True, inline="always")
-def kc_lookup(speed_rpm, pedal, kc_speed_rpm, kc_pedal, kc_table):
-    """Combustion modulation factor k_c [N m]: bilinear in (speed, pedal), clamped outside the grid."""
+def kc_bracket(speed_rpm, pedal, kc_speed_rpm, kc_pedal):
+    """Grid cell and weights (i, wi, j, wj) of (speed, pedal): the basis maps share the grid, so one
+    search serves them all (kc_value)."""
     i, wi = _bracket(kc_speed_rpm, speed_rpm)
     j, wj = _bracket(kc_pedal, pedal)
+    return i, wi, j, wj
+
+
+@njit(cache=True, inline="always")
+def kc_lookup(speed_rpm, pedal, kc_speed_rpm, kc_pedal, kc_table):
+    """Combustion modulation factor k_c [N m]: bilinear in (speed, pedal), clamped outside the grid."""
+    i, wi, j, wj = kc_bracket(speed_rpm, pedal, kc_speed_rpm, kc_pedal)
+    return kc_value(kc_table, i, wi, j, wj)
+
+
+@njit(cache=True, inline="always")
+def kc_value(kc_table, i, wi, j, wj):
+    """k_c of one basis map in the cell kc_bracket found."""
     a = kc_table[i, j] + wj * (kc_table[i, j + 1] - kc_table[i, j])
     b = kc_table[i + 1, j] + wj * (kc_table[i + 1, j + 1] - kc_table[i + 1, j])
     return a + wi * (b - a)

@@ -109,18 +109,20 @@ def step(p, tp, peaks, bp, body, wheels, brakes, shaft_l_nm, shaft_r_nm, brake_d
          grade, dt):
     r = p.wheel_radius_m
     v = body[V_SPEED]
-    theta = np.arctan(grade)
+    # road angle theta = arctan(grade): cos = 1/sqrt(1 + grade^2), sin = grade cos (one sqrt, no trig)
+    cos_t = 1.0 / np.sqrt(1.0 + grade * grade)
+    sin_t = grade * cos_t
     mg = p.mass_kg * G
     # axle loads, with last tick's acceleration (no algebraic loop)
-    f_front = mg * np.cos(theta) * p.front_static_share - p.mass_kg * (body[V_ACCEL] + G * np.sin(theta)) \
+    f_front = mg * cos_t * p.front_static_share - p.mass_kg * (body[V_ACCEL] + G * sin_t) \
         * p.cg_height_m / p.wheelbase_m
     f_front = min(max(f_front, 0.0), mg)
     wheels[0, W_FZ] = 0.5 * f_front
     wheels[1, W_FZ] = 0.5 * f_front
-    wheels[2, W_FZ] = mg * np.cos(theta) - f_front
+    wheels[2, W_FZ] = mg * cos_t - f_front
 
     m_eff = p.mass_kg
-    force = -road_load(p, v) - mg * np.sin(theta)
+    force = -road_load(p, v) - mg * sin_t
     for i in range(N_WHEELS):
         t_drive = shaft_l_nm if i == 0 else (shaft_r_nm if i == 1 else 0.0)
         cap = brake_demand * (bp.rear_torque_max_nm if i == 2 else bp.front_torque_max_nm)
