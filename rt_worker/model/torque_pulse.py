@@ -78,27 +78,35 @@ def inertia_map(
 
 
 @njit(cache=True, inline="always")
-def map_value(table, theta_rad):
-    """Periodic linear interpolation of a crank-angle map spanning 4*pi; theta any real (large, negative)."""
-    n = table.shape[0]
+def map_index(n, theta_rad):
+    """(i, j, frac): theta between samples i and j = i + 1 (mod n) of an n-point map spanning 4*pi;
+    theta any real (large, negative)."""
     pos = theta_rad * (n / FOUR_PI)
     pos = pos - n * math.floor(pos / n)
     if pos >= n:  # pos rounds up to n for tiny negative theta
         pos -= n
     i = int(pos)
-    frac = pos - i
     j = i + 1
     if j >= n:
         j = 0
+    return i, j, pos - i
+
+
+@njit(cache=True, inline="always")
+def map_value(table, theta_rad):
+    """Periodic linear interpolation of a crank-angle map spanning 4*pi."""
+    i, j, frac = map_index(table.shape[0], theta_rad)
     return table[i] + frac * (table[j] - table[i])
 
 
 @njit(cache=True, inline="always")
 def combustion_pulse(theta_rad, k_c, first, g_c):
-    """Combustion pulse [N m]: sum_j k_c[first + j] * g_c[j](theta) over the basis maps g_c (n_basis, n)."""
+    """Combustion pulse [N m]: sum_j k_c[first + j] * g_c[j](theta) over the basis maps g_c (n_basis, n),
+    which share their angle grid: one index for all."""
+    i, k, frac = map_index(g_c.shape[1], theta_rad)
     out = 0.0
     for j in range(g_c.shape[0]):
-        out += k_c[first + j] * map_value(g_c[j], theta_rad)
+        out += k_c[first + j] * (g_c[j, i] + frac * (g_c[j, k] - g_c[j, i]))
     return out
 
 
