@@ -1,7 +1,7 @@
 """Input and output dynamometers and the half-shafts between the differential and the output dynos.
 
 Input dyno: torque-controlled PMSM. The mean-torque setpoint from the fiber link passes a setpoint lag;
-the drive adds the crank-angle maps (played back at its own high rate, at the plant's sub-steps) and the
+the drive adds the crank-angle maps (played back at its own high rate, at the drive's sub-steps) and the
 current loop (a fast first-order lag) makes the air-gap torque. Two ratings, as ETP drives have: the
 continuous torque and power limit bound the mean; the peak torque (the converter's short-time current)
 bounds mean + pulse. Where the command passes the peak it is clipped and the plant counts the time (the
@@ -28,7 +28,7 @@ INPUT_SPEC = ParamSpec("input_dyno", [
     Param("torque_peak_nm", "N m", 10.0, 20000.0, "peak air-gap torque (bounds mean + pulse)"),
     Param("power_max_w", "W", 1e3, 2e6, "power limit (bounds the mean)"),
     Param("torque_meter_resolution_nm", "N m", 0.0, 5.0, "quantisation of the shaft torque meter"),
-    Param("playback_substeps", "-", 1.0, 64.0, "plant sub-steps per tick (the drive's map playback)"),
+    Param("playback_substeps", "-", 1.0, 64.0, "input-drive sub-steps per tick (map playback, current loop)"),
     Param("map_playback_lead_s", "s", 0.0, 0.001,
           "the drive reads the crank-angle maps this far ahead of the encoder angle, cancelling its "
           "current-loop and sampling delay (else the 6th order lags ~11 deg at 6000 rpm)"),

@@ -8,10 +8,10 @@ towards eta at high load, as measured gearbox efficiency maps do.
 Oil pump: driven by the converter hub at engine speed, drag a sgn(w) + b w (the pressure it delivers is
 nearly constant, the viscous share grows with speed).
 
-Both are evaluated once per tick, from the tick's first speeds and the last sub-step's element torques,
-and held over the sub-steps: they change on the time scale of the driveline's modes, not of the drive's
-map playback. Their power goes into the plant's loss bookkeeping with the speeds of each sub-step, so the
-energy balance still closes exactly. The sign is smoothed over SIGN_SPEED_RAD_S, so a loss never drives
+Both are evaluated once per tick, from the tick's first speeds and last tick's element torques, for the
+driveline's one step per tick: they change on the time scale of the driveline's modes, not of the drive's
+map playback. Their power goes into the plant's loss bookkeeping with the step's new speeds, as the other
+torques', so the energy balance still closes. The sign is smoothed over SIGN_SPEED_RAD_S, so a loss never drives
 a shaft through zero speed (at rest it fades: no stiction in a mesh).
 """
 

@@ -2,8 +2,9 @@
 playback, torque converter with lock-up, clutch-to-clutch gearbox, open differential, unequal
 half-shafts, speed-controlled output dynos, TCU emulation and the sensors, behind the Bench signals.
 
-Each 250 us tick runs `substeps` plant sub-steps, as the drive plays its maps at its own high rate, so
-the pulse reaches the transmission input with its shape (200 Hz firing at 6000 rpm).
+Each 250 us tick runs `substeps` sub-steps of the input drive, as it plays its maps at its own high
+rate, so the pulse reaches the transmission input with its shape (200 Hz firing at 6000 rpm); the
+driveline behind it takes one step per tick with the tick mean of the air-gap torque (step's doc).
 """
 
 from typing import NamedTuple
@@ -127,9 +128,36 @@ def halfshaft(k, c, lash, phi, dw):
 
 
 @njit(cache=True, inline="always")
+def held_gain(k, n):
+    """Gain over n sub-steps of a first-order lag x += (u - x) k with its input u held: 1 - (1 - k)^n.
+    The lags stepped once per tick take it, so a held input moves them as the sub-stepped drive did."""
+    r = 1.0
+    for _ in range(n):
+        r *= 1.0 - k
+    return 1.0 - r
+
+
+@njit(cache=True, inline="always")
 def step(bp, s, setp, tcu_rx, meas, tcu_tx, dt):
     """One tick of the bench: setpoints and the TCU's received CAN signals (ECU_TX order) in,
-    measurements and the TCU's CAN signals (TCU_TX order) out."""
+    measurements and the TCU's CAN signals (TCU_TX order) out.
+
+    Multirate: only the drive's fast part (setpoint lag, map playback, current loop with its peak rating
+    and clip count) runs `substeps` sub-steps of h = dt/substeps, as the drive does; the driveline
+    (4x4 solve, converter, losses, half-shafts with lash, torque-meter filter and loop delay, output
+    dynos) takes one step of dt with the tick mean of the air-gap torque. For the rotor (an inertia
+    between air gap and shaft) that mean is exact: J dw = integral of the torque over the tick, whatever
+    its shape within the tick, so the tick-end speed sees the whole pulse and the torque meter's tick
+    mean is T_airgap_mean - J_m (w_end - w_start)/dt exactly. What the driveline does not see is the
+    within-tick shape of its forcing (a ZOH of the mean): the tick mean of a sine of frequency f is its
+    value at mid-tick times sinc(f dt), 0.4 % at 200 Hz (order 2 at 6000 rpm), 3.7 % at 600 Hz
+    (order 6) - the same averaging the 4 kHz sensors apply to what they report. The implicit 4x4 solve
+    is stable at any step; the explicit parts at dt = 250 us are far inside their limits: the
+    half-shafts on the side gears omega dt = sqrt((k_l + k_r)/(2 J_sg)) dt ~ 0.14 (limit 2), their
+    damping (c_l + c_r) dt/(2 J_sg) ~ 0.16, the dyno PI k_p dt/J_dyno ~ 0.15, the converter's
+    dT/dw dt/J at most 0.1 (6500 rpm, SR 0.95). The first-order lags stepped per tick (clutch pressure,
+    output torque meter filter) take held_gain, their sub-stepped gain for an input held over the tick.
+    """
     ip = bp.input_dyno
     od = bp.output_dyno
     gp = bp.gearbox
@@ -139,114 +167,105 @@ def step(bp, s, setp, tcu_rx, meas, tcu_tx, dt):
     q = s.q
     tcu.step(bp.tcu, gp, bp.converter, s.tcu, s.cmd, s.cap, setp[bi.SP_SELECTOR],
              tcu_rx[tcu.RX_GEAR_REQ], tcu_rx[tcu.RX_TORQUE], q[gb.Q_IN], q[gb.Q_T], q[gb.Q_C], dt)
-    k_hyd = min(h / bp.tcu.hydraulic_lag_s, 1.0)
+    k_hyd = held_gain(min(h / bp.tcu.hydraulic_lag_s, 1.0), n_sub)
+    for e in range(s.cap.shape[0]):
+        c = s.cap[e] + (s.cmd[e] * bp.cap_max[e] - s.cap[e]) * k_hyd
+        # an exponential decay ends in subnormal floats, which cost ~100x per operation: flush
+        s.cap[e] = c if c > 1e-6 else 0.0
+    # the drive's fast part: mean setpoint through its lag, plus the crank-angle maps played at the angle
+    # the tick-start speed predicts (the speed moves < 0.1 % within a tick), through the current loop
     k_sp = min(h / ip.setpoint_lag_s, 1.0) if ip.setpoint_lag_s > 0.0 else 1.0
     pulse_on = setp[bi.SP_IN_PULSE_ON] > 0.5
     cyl = int(setp[bi.SP_IN_PULSE_MAP])
-    j_motor = ip.rotor_inertia_kg_m2
-    # once per tick, held over the sub-steps: the losses (losses.py) and, with a loop delay, the torque
-    # meter signal the output dynos' feed-forward uses (that of n ticks ago; else the live one per sub-step)
+    gc = bp.g_c if cyl <= 0 else bp.g_c_misfire[cyl - 1]
+    w_start = q[gb.Q_IN]
+    theta_start = x[X_THETA]
+    airgap_sum = 0.0
+    n_clipped = 0.0
+    for k in range(n_sub):
+        x[X_T_MEAN] += (setp[bi.SP_IN_TORQUE_MEAN_NM] - x[X_T_MEAN]) * k_sp
+        pulse = 0.0
+        if pulse_on:
+            # played ahead of the encoder angle by the drive's current-loop and sampling delay
+            theta = theta_start + w_start * (k * h + ip.map_playback_lead_s)
+            pulse = (map_value(bp.g_in, theta) * setp[bi.SP_IN_INERTIA_MOD]
+                     + combustion_pulse(theta, setp, bi.SP_IN_KC, gc))
+        x[X_T_AIRGAP], clipped = dynos.input_airgap(ip, x[X_T_AIRGAP], x[X_T_MEAN], pulse, w_start, h)
+        n_clipped += clipped
+        airgap_sum += x[X_T_AIRGAP]
+    x[X_IN_CLIPPED_S] += h * n_clipped
+    t_airgap = airgap_sum / n_sub
+    # the driveline, one step of dt. The losses (losses.py) from the tick's first speeds and last tick's
+    # element torques; the output dynos' feed-forward from the torque meter signal (with a loop delay,
+    # that of n ticks ago; else this tick's)
     t_pump_drag = losses.pump_drag(gp, q[gb.Q_IN])
     t_mesh = losses.mesh_loss(gp, bp.rows, s.elem_torque, q[gb.Q_C])
-    n_delay = min(int(od.loop_delay_s / dt + 0.5), dynos.N_DELAY)
-    ff_l = dynos.delayed(x, X_DELAY_L, n_delay, x[X_METER_L])
-    ff_r = dynos.delayed(x, X_DELAY_R, n_delay, x[X_METER_R])
-    k_meter = min(h / od.torque_meter_filter_s, 1.0) if od.torque_meter_filter_s > 0.0 else 1.0
-    rate_l = (setp[bi.SP_OUT_SPEED_L] - x[X_SET_L]) / dt
-    rate_r = (setp[bi.SP_OUT_SPEED_R] - x[X_SET_R]) / dt
+    t_pump, t_turb = tc.torques(bp.converter, q[gb.Q_IN], q[gb.Q_T])
     k_l = od.halfshaft_stiffness_left_nm_rad
     k_r = od.halfshaft_stiffness_right_nm_rad
     c_l = od.halfshaft_damping_left_nm_s_rad
     c_r = od.halfshaft_damping_right_nm_s_rad
     lash = od.halfshaft_lash_rad
-    mean_w_in = 0.0
-    mean_t_in = 0.0
-    mean_t_l = 0.0
-    mean_t_r = 0.0
-    mean_w_l = 0.0
-    mean_w_r = 0.0
-    for k in range(n_sub):
-        frac = (k + 1.0) / n_sub
-        for e in range(s.cap.shape[0]):
-            c = s.cap[e] + (s.cmd[e] * bp.cap_max[e] - s.cap[e]) * k_hyd
-            # an exponential decay ends in subnormal floats, which cost ~100x per operation: flush
-            s.cap[e] = c if c > 1e-6 else 0.0
-        # input drive: mean setpoint through its lag, plus the crank-angle maps, through the current loop
-        x[X_T_MEAN] += (setp[bi.SP_IN_TORQUE_MEAN_NM] - x[X_T_MEAN]) * k_sp
-        pulse = 0.0
-        if pulse_on:
-            gc = bp.g_c if cyl <= 0 else bp.g_c_misfire[cyl - 1]
-            # played ahead of the encoder angle by the drive's current-loop and sampling delay
-            theta = x[X_THETA] + q[gb.Q_IN] * ip.map_playback_lead_s
-            pulse = (map_value(bp.g_in, theta) * setp[bi.SP_IN_INERTIA_MOD]
-                     + combustion_pulse(theta, setp, bi.SP_IN_KC, gc))
-        x[X_T_AIRGAP], clipped = dynos.input_airgap(ip, x[X_T_AIRGAP], x[X_T_MEAN], pulse, q[gb.Q_IN], h)
-        x[X_IN_CLIPPED_S] += h * clipped
-        t_pump, t_turb = tc.torques(bp.converter, q[gb.Q_IN], q[gb.Q_T])
-        w_sl = q[gb.Q_C] + q[gb.Q_D]
-        w_sr = q[gb.Q_C] - q[gb.Q_D]
-        dw_l = w_sl - x[X_DYNO_W_L]
-        dw_r = w_sr - x[X_DYNO_W_R]
-        ts_l, td_l = halfshaft(k_l, c_l, lash, x[X_PHI_L], dw_l)
-        ts_r, td_r = halfshaft(k_r, c_r, lash, x[X_PHI_R], dw_r)
-        t_l = ts_l + td_l
-        t_r = ts_r + td_r
-        drag_t = gp.turbine_drag_nm_s_rad * q[gb.Q_T]
-        drag_c = gp.carrier_drag_nm_s_rad * q[gb.Q_C] + t_mesh
-        s.q_ext[gb.Q_IN] = x[X_T_AIRGAP] - t_pump - t_pump_drag
-        s.q_ext[gb.Q_T] = t_turb - drag_t
-        s.q_ext[gb.Q_C] = -t_l - t_r - drag_c
-        s.q_ext[gb.Q_D] = -t_l + t_r
-        w_in_old = q[gb.Q_IN]
-        fric = gb.solve_step(gp, q, bp.inertia, bp.rows, s.cap, s.q_ext, h, s.mat, s.rhs, s.lin,
-                             s.elem_torque)
-        # output dynos track the ramped setpoint, against the half-shaft torque as their torque meters read it
-        x[X_METER_L] += (t_l - x[X_METER_L]) * k_meter
-        x[X_METER_R] += (t_r - x[X_METER_R]) * k_meter
-        if n_delay == 0:
-            ff_l = x[X_METER_L]
-            ff_r = x[X_METER_R]
-        set_l = x[X_SET_L] + frac * (setp[bi.SP_OUT_SPEED_L] - x[X_SET_L])
-        set_r = x[X_SET_R] + frac * (setp[bi.SP_OUT_SPEED_R] - x[X_SET_R])
-        tm_l, x[X_DYNO_I_L] = dynos.output_torque(od, x[X_DYNO_I_L], set_l, rate_l, x[X_DYNO_W_L], ff_l, h)
-        tm_r, x[X_DYNO_I_R] = dynos.output_torque(od, x[X_DYNO_I_R], set_r, rate_r, x[X_DYNO_W_R], ff_r, h)
-        x[X_DYNO_W_L] += h * (t_l + tm_l) / od.rotor_inertia_kg_m2
-        x[X_DYNO_W_R] += h * (t_r + tm_r) / od.rotor_inertia_kg_m2
-        w_sl = q[gb.Q_C] + q[gb.Q_D]
-        w_sr = q[gb.Q_C] - q[gb.Q_D]
-        x[X_PHI_L] += h * (w_sl - x[X_DYNO_W_L])
-        x[X_PHI_R] += h * (w_sr - x[X_DYNO_W_R])
-        w_in = q[gb.Q_IN]
-        x[X_THETA] = (x[X_THETA] + h * w_in) % FOUR_PI
-        # torque meter between rotor and pump: what the rotor does not spend on its own acceleration
-        t_shaft = x[X_T_AIRGAP] - j_motor * (w_in - w_in_old) / h
-        x[X_T_SHAFT_IN] = t_shaft
-        # energy bookkeeping with the new speeds, as the implicit step applies the torques
-        x[X_E_AIRGAP] += h * x[X_T_AIRGAP] * w_in
-        x[X_E_IN_SHAFT] += h * t_shaft * w_in
-        x[X_E_ABS_IN] += h * abs(t_shaft * w_in)
-        x[X_E_OUT] += h * (t_l * x[X_DYNO_W_L] + t_r * x[X_DYNO_W_R])
-        x[X_E_LOSS] += h * (fric + t_pump * w_in - t_turb * q[gb.Q_T] + drag_t * q[gb.Q_T]
-                            + drag_c * q[gb.Q_C] + t_pump_drag * w_in + td_l * (w_sl - x[X_DYNO_W_L])
-                            + td_r * (w_sr - x[X_DYNO_W_R]))
-        mean_w_in += w_in
-        mean_t_in += t_shaft
-        mean_t_l += t_l
-        mean_t_r += t_r
-        mean_w_l += x[X_DYNO_W_L]
-        mean_w_r += x[X_DYNO_W_R]
+    ts_l, td_l = halfshaft(k_l, c_l, lash, x[X_PHI_L], q[gb.Q_C] + q[gb.Q_D] - x[X_DYNO_W_L])
+    ts_r, td_r = halfshaft(k_r, c_r, lash, x[X_PHI_R], q[gb.Q_C] - q[gb.Q_D] - x[X_DYNO_W_R])
+    t_l = ts_l + td_l
+    t_r = ts_r + td_r
+    drag_t = gp.turbine_drag_nm_s_rad * q[gb.Q_T]
+    drag_c = gp.carrier_drag_nm_s_rad * q[gb.Q_C] + t_mesh
+    s.q_ext[gb.Q_IN] = t_airgap - t_pump - t_pump_drag
+    s.q_ext[gb.Q_T] = t_turb - drag_t
+    s.q_ext[gb.Q_C] = -t_l - t_r - drag_c
+    s.q_ext[gb.Q_D] = -t_l + t_r
+    fric = gb.solve_step(gp, q, bp.inertia, bp.rows, s.cap, s.q_ext, dt, s.mat, s.rhs, s.lin, s.elem_torque)
+    # output dynos track the setpoint (ramped from last tick's over the tick), against the half-shaft
+    # torque as their torque meters read it
+    n_delay = min(int(od.loop_delay_s / dt + 0.5), dynos.N_DELAY)
+    ff_l = dynos.delayed(x, X_DELAY_L, n_delay, x[X_METER_L])   # pushes the tick-start signal
+    ff_r = dynos.delayed(x, X_DELAY_R, n_delay, x[X_METER_R])
+    k_meter = held_gain(min(h / od.torque_meter_filter_s, 1.0), n_sub) if od.torque_meter_filter_s > 0.0 else 1.0
+    x[X_METER_L] += (t_l - x[X_METER_L]) * k_meter
+    x[X_METER_R] += (t_r - x[X_METER_R]) * k_meter
+    if n_delay == 0:
+        ff_l = x[X_METER_L]
+        ff_r = x[X_METER_R]
+    rate_l = (setp[bi.SP_OUT_SPEED_L] - x[X_SET_L]) / dt
+    rate_r = (setp[bi.SP_OUT_SPEED_R] - x[X_SET_R]) / dt
+    wd_l = x[X_DYNO_W_L]
+    wd_r = x[X_DYNO_W_R]
+    tm_l, x[X_DYNO_I_L] = dynos.output_torque(od, x[X_DYNO_I_L], setp[bi.SP_OUT_SPEED_L], rate_l, wd_l, ff_l, dt)
+    tm_r, x[X_DYNO_I_R] = dynos.output_torque(od, x[X_DYNO_I_R], setp[bi.SP_OUT_SPEED_R], rate_r, wd_r, ff_r, dt)
+    x[X_DYNO_W_L] += dt * (t_l + tm_l) / od.rotor_inertia_kg_m2
+    x[X_DYNO_W_R] += dt * (t_r + tm_r) / od.rotor_inertia_kg_m2
+    dw_l = q[gb.Q_C] + q[gb.Q_D] - x[X_DYNO_W_L]
+    dw_r = q[gb.Q_C] - q[gb.Q_D] - x[X_DYNO_W_R]
+    x[X_PHI_L] += dt * dw_l
+    x[X_PHI_R] += dt * dw_r
+    w_in = q[gb.Q_IN]
+    x[X_THETA] = (theta_start + 0.5 * dt * (w_start + w_in)) % FOUR_PI
+    # torque meter between rotor and pump, its tick mean: what the rotor did not spend on its acceleration
+    t_shaft = t_airgap - ip.rotor_inertia_kg_m2 * (w_in - w_start) / dt
+    x[X_T_SHAFT_IN] = t_shaft
+    # energy bookkeeping with the new speeds, as the implicit step applies the torques
+    x[X_E_AIRGAP] += dt * t_airgap * w_in
+    x[X_E_IN_SHAFT] += dt * t_shaft * w_in
+    x[X_E_ABS_IN] += dt * abs(t_shaft * w_in)
+    x[X_E_OUT] += dt * (t_l * x[X_DYNO_W_L] + t_r * x[X_DYNO_W_R])
+    x[X_E_LOSS] += dt * (fric + t_pump * w_in - t_turb * q[gb.Q_T] + drag_t * q[gb.Q_T] + drag_c * q[gb.Q_C]
+                         + t_pump_drag * w_in + td_l * dw_l + td_r * dw_r)
     x[X_SET_L] = setp[bi.SP_OUT_SPEED_L]
     x[X_SET_R] = setp[bi.SP_OUT_SPEED_R]
-    x[X_HS_L] = mean_t_l / n_sub
-    x[X_HS_R] = mean_t_r / n_sub
-    # sensors: tick means (what an anti-aliased 4 kHz front end delivers), torque meter resolution
+    # sensors: tick means (what an anti-aliased 4 kHz front end delivers), torque meter resolution; the
+    # half-shaft torque and dyno speed: mean of the step's two ends
+    es_l, ed_l = halfshaft(k_l, c_l, lash, x[X_PHI_L], dw_l)
+    es_r, ed_r = halfshaft(k_r, c_r, lash, x[X_PHI_R], dw_r)
+    x[X_HS_L] = 0.5 * (t_l + es_l + ed_l)
+    x[X_HS_R] = 0.5 * (t_r + es_r + ed_r)
     res = ip.torque_meter_resolution_nm
-    t_in = mean_t_in / n_sub
-    meas[bi.M_IN_SPEED] = mean_w_in / n_sub
-    meas[bi.M_IN_TORQUE] = np.round(t_in / res) * res if res > 0.0 else t_in
+    meas[bi.M_IN_SPEED] = 0.5 * (w_start + w_in)
+    meas[bi.M_IN_TORQUE] = np.round(t_shaft / res) * res if res > 0.0 else t_shaft
     meas[bi.M_CRANK_ANGLE] = x[X_THETA]
     meas[bi.M_OUT_TORQUE_L] = x[X_HS_L]
     meas[bi.M_OUT_TORQUE_R] = x[X_HS_R]
-    meas[bi.M_OUT_SPEED_L] = mean_w_l / n_sub
-    meas[bi.M_OUT_SPEED_R] = mean_w_r / n_sub
+    meas[bi.M_OUT_SPEED_L] = 0.5 * (wd_l + x[X_DYNO_W_L])
+    meas[bi.M_OUT_SPEED_R] = 0.5 * (wd_r + x[X_DYNO_W_R])
     tcu.outputs(s.tcu, q[gb.Q_T], tcu_tx)
