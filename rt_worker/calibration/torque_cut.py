@@ -206,12 +206,18 @@ class _Case:
         return d
 
     def _approach(self) -> float:
-        """Start speed: the line less what the car gains while held in gear g for settle_s."""
+        """Start speed: the line less what the car gains while held in gear g for settle_s, then once more
+        from that start (the gain depends on the speed: in 1st at pedal 0.4 the first estimate arrived
+        1.2 km/h above the line, since the run starts at its torque equilibrium)."""
         from rt_worker import scenario, sim
 
-        r = sim.simulate(scenario.parse(self.scenario_dict(self.v_line, None, None)))
-        gained = float(r.trace["vehicle_speed_kmh"][-1]) - self.v_line
-        return round(min(max(self.v_line - gained, 0.0), 250.0), 2)
+        def end_speed(v0: float) -> float:
+            tr = sim.simulate(scenario.parse(self.scenario_dict(v0, None, None))).trace
+            return float(tr["vehicle_speed_kmh"][-1])
+
+        v0 = min(max(2.0 * self.v_line - end_speed(self.v_line), 0.0), 250.0)
+        v0 += self.v_line - end_speed(v0)
+        return round(min(max(v0, 0.0), 250.0), 2)
 
     def params_with(self, table: dict):
         from rt_worker.model import ecu
