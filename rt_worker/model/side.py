@@ -284,8 +284,12 @@ def step(mp, ms, prog, t, meas, rx, setp, tx, dt, stop_mps2):
         setp[bi.SP_OUT_SPEED_R] = ms.wheels[1, vehicle.W_OMEGA]
     # ECU CAN frame contents
     tx[TX_SPEED] = rpm
-    tx[TX_TORQUE] = t_eff
-    tx[TX_TORQUE_REQ] = t_req
+    # the CAN torques are at the flange (brake torque), what the TCU's shift pressures are computed for; the
+    # indicated t_eff carries C_e w more (12 N m at 1900 rpm: at pedal 0.2 the on-coming clutch was commanded a
+    # third above the input torque and tied the 1-2 upshift up)
+    friction = ep.friction_nm_s_rad * w_e
+    tx[TX_TORQUE] = t_eff - friction
+    tx[TX_TORQUE_REQ] = t_req - friction
     tx[TX_PEDAL] = 100.0 * pedal
     tx[TX_GEAR_REQ] = gear_req
     tx[TX_SELECTOR] = selector
