@@ -65,15 +65,19 @@ def _pre_roll(s, run_ticks, dt, prog, tick0: int):
     half-shaft torque sum)."""
     n = int(round(CHUNK_S / dt))
     trace = np.zeros((n, N_CHANNELS))
+    # the scenario's limits judge the run, not the settling before it (a limit the start state already violates
+    # trips in the run's first ticks, where it is shown and archived); the non-finite guards stay on
+    no = s.safety.ch[:0]
+    guards_only = s.safety._replace(ch=no, lo=s.safety.lo[:0], hi=s.safety.hi[:0], level=no, hold_ticks=no)
     last = None
     t = 0.0
     while True:
-        ran, _ = run_ticks(s.params.model, s.ms, prog, s.params.bench, s.ps, s.safety, s.safety_state, s.can_e,
+        ran, _ = run_ticks(s.params.model, s.ms, prog, s.params.bench, s.ps, guards_only, s.safety_state, s.can_e,
                            s.can_t, s.buf, tick0, n, 1, trace, 0, s.row)
         tick0 += ran
         t += ran * dt
         if s.safety_state.s[safety.S_ACTIVE]:
-            raise RuntimeError(f"{s.scenario.name}: the start equilibrium's pre-roll tripped a limit")
+            raise RuntimeError(f"{s.scenario.name}: the start equilibrium's pre-roll hit a non-finite guard")
         now = (np.mean(trace[:, CH.halfshaft_torque_left_nm] + trace[:, CH.halfshaft_torque_right_nm]),
                np.mean(trace[:, CH.engine_speed_rpm]))
         if t >= MAX_S or (t >= MIN_S and last is not None and abs(now[0] - last[0]) < TOL_NM

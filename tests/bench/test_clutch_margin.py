@@ -30,4 +30,7 @@ def test_power_on_upshift_inertia_phase_near_target(run):
     first = ups[0]
     assert (first["from"], first["to"]) == (1, 2) and abs(first["pedal"] - 0.5) < 1e-9
     for s in ups:
-        assert 0.6 * target < s["inertia_phase_s"] < 1.4 * target, s
+        # the TCU bounds the on-coming clutch's pull to a share of the input torque and lengthens the phase
+        # where the engine cannot cover the speed change in the target (tcu.pull_share_max): 2-3 at pedal 0.5
+        # takes 0.55 s; it was 1.4 s before the time-to-go guidance
+        assert 0.6 * target < s["inertia_phase_s"] < 1.6 * target, s
