@@ -11,7 +11,9 @@ APT    := DEBIAN_FRONTEND=noninteractive apt-get
 
 .PHONY: run ftp75 test bench lint venv docker-compose-cli chromium etp-maps
 
+# til warm first: it compiles (or loads) every numba entry point with a line each, so the console opens ready
 run: $(STAMP) $(NPM_STAMP)
+	$(BIN)/til warm
 	$(BIN)/til serve --data data
 
 ftp75: $(STAMP)

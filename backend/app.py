@@ -16,6 +16,7 @@ from backend import auth
 from backend.api.finite_json import FiniteJSON
 from backend.api.routes import (
     calibrations,
+    contract,
     cycles,
     estop,
     health,
@@ -123,6 +124,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         return JSONResponse({"detail": f"worker unavailable: {e}"}, status_code=503)
 
     app.include_router(health.router, prefix="/api")
+    app.include_router(contract.router, prefix="/api")
     for r in (signals, parameter_sets, cycles, scenarios, schedules, runs, estop, calibrations, tokens, live):
         app.include_router(r.router, prefix="/api", responses=ERRORS)
     app.include_router(tokens.me_router, prefix="/api", responses=ERRORS)

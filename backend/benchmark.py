@@ -102,7 +102,7 @@ class _Serve:
         with socket.socket() as s:
             s.bind(("127.0.0.1", 0))
             self.port = s.getsockname()[1]
-        self.proc = subprocess.Popen([sys.executable, "-m", "rt_worker.cli", "serve", "--data", self.dir.name,
+        self.proc = subprocess.Popen([sys.executable, "-m", "til_cli", "serve", "--data", self.dir.name,
                                       "--port", str(self.port)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         import httpx
 

@@ -7,6 +7,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from rt_worker.worker.contract import RunState, SettableName
+
 
 class Strict(BaseModel):
     model_config = ConfigDict(extra="forbid")
@@ -126,7 +128,7 @@ class RunOut(BaseModel):
     scenario_name: str
     clock: str
     duration_s: float | None
-    state: str
+    state: RunState
     reason: str
     started_by: str | None
     stopped_by: str | None
@@ -167,7 +169,7 @@ class TicketOut(BaseModel):
 
 
 class SetIn(Strict):
-    name: Literal["grade_pct", "mu_left", "mu_right"]
+    name: SettableName
     value: float = Field(allow_inf_nan=False)
 
 

@@ -52,7 +52,7 @@ class Cell:
     def __init__(self, data: Path):
         self.port = _port()
         self.log = open(data.parent / f"{data.name}-serve.log", "wb")  # noqa: SIM115 - the server's, while it runs
-        self.proc = subprocess.Popen([sys.executable, "-m", "rt_worker.cli", "serve", "--data", str(data),
+        self.proc = subprocess.Popen([sys.executable, "-m", "til_cli", "serve", "--data", str(data),
                                       "--port", str(self.port)], stdout=self.log, stderr=self.log)
         self.url = f"http://127.0.0.1:{self.port}"
         for _ in range(900):

@@ -6,9 +6,10 @@
   `tick_budget_fraction` = step_ns / 250 000 is the share of a real-time period it uses.
 - ftp75_real_time_factor_median: simulated / wall time of `Simulation(...).run()` over FTP-75 (all
   1874 s unless cycle_s is given), median over `repeats` runs, after the step is compiled.
-- jit_compile_s: in a subprocess with a fresh, empty NUMBA_CACHE_DIR, the time of the first
-  `advance(1)` after the Simulation is set up (numba compiles the whole inlined step there).
-- cache_hit / first_tick_cached_s: a second subprocess with that same NUMBA_CACHE_DIR; `cache_hit` is
+- jit_compile_s: in a subprocess with a fresh, empty NUMBA_CACHE_DIR, the time to set the Simulation
+  up (its start pre-roll compiles the whole inlined step) and run its first `advance(1)`.
+- cache_hit / first_tick_cached_s (set-up + first advance): a second subprocess with that same
+  NUMBA_CACHE_DIR; `cache_hit` is
   true when `run_ticks.stats.cache_hits` is non-empty there.
 
 rt_worker/__init__.py keys NUMBA_CACHE_DIR on a hash of the package's sources unless it is already set;
@@ -89,9 +90,9 @@ def _step_cost(repeats: int) -> list[float]:
     from rt_worker import scenario, sim
 
     t_start, t_end = STEADY_STRETCH_S
-    s = sim.Simulation(scenario.load(SCENARIO), duration_s=t_end)
     t0 = time.perf_counter()
-    s.advance(1)   # compiles, or loads the user's cache
+    s = sim.Simulation(scenario.load(SCENARIO), duration_s=t_end)   # its start pre-roll compiles or loads the cache
+    s.advance(1)
     _log(f"step ready in {time.perf_counter() - t0:.1f} s; driving to {t_start:.0f} s")
     chunk = int(round(20.0 / sim.DT))
     while s.tick < int(round(t_start / sim.DT)):
@@ -125,10 +126,11 @@ def run_benchmark(cycle_s: float | None = None, repeats: int = 3) -> dict:
     with tempfile.TemporaryDirectory(prefix="til-bench-numba-") as cache_dir:
         _log("JIT compile in a subprocess with an empty numba cache (about a minute)")
         fresh = _probe(cache_dir)
-        _log(f"  first advance(1): {fresh['first_advance_s']:.1f} s")
+        _log(f"  set-up + first advance(1): {fresh['setup_s'] + fresh['first_advance_s']:.1f} s")
         _log("second subprocess on that cache")
         cached = _probe(cache_dir)
-        _log(f"  first advance(1): {cached['first_advance_s']:.2f} s, cache hits {cached['cache_hits']}")
+        _log(f"  set-up + first advance(1): {cached['setup_s'] + cached['first_advance_s']:.2f} s, "
+             f"cache hits {cached['cache_hits']}")
 
     return {
         "step_ns_median": round(step_ns, 1),
@@ -138,10 +140,10 @@ def run_benchmark(cycle_s: float | None = None, repeats: int = 3) -> dict:
         "ftp75_real_time_factor_median": round(statistics.median(rtf), 2),
         "ftp75_real_time_factor_runs": [round(r, 2) for r in rtf],
         "ftp75_sim_time_s": sim_t,
-        "jit_compile_s": round(fresh["first_advance_s"], 2),
+        "jit_compile_s": round(fresh["setup_s"] + fresh["first_advance_s"], 2),
         "jit_setup_s": round(fresh["setup_s"], 2),
         "cache_hit": cached["cache_hits"] > 0,
-        "first_tick_cached_s": round(cached["first_advance_s"], 3),
+        "first_tick_cached_s": round(cached["setup_s"] + cached["first_advance_s"], 3),
         "repeats": repeats,
         **machine_info(),
     }

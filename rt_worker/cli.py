@@ -1,4 +1,6 @@
-"""`til`: the command line. Bad input is one line on stderr and exit code 2, never a traceback."""
+"""The worker side's command line: `til sim`, `til worker`, `til etp`, ... (`python -m rt_worker.cli`, which the
+backend spawns its worker with). `til` itself (til_cli) adds the backend's commands above it: rt_worker never
+imports backend. Bad input is one line on stderr and exit code 2, never a traceback."""
 
 from __future__ import annotations
 
@@ -11,6 +13,7 @@ from rt_worker.cycles import CycleError
 from rt_worker.etp import commands as etp_commands
 from rt_worker.params import ParamError
 from rt_worker.worker import commands as worker_commands
+from rt_worker.worker import warm
 
 EXIT_BAD_INPUT = 2
 
@@ -26,19 +29,15 @@ def _progress(t: float, total: float) -> None:
 
 def cmd_sim(args) -> int:
     from rt_worker import scenario, sim
-    from rt_worker.analysis import driveline_validity as dv
 
     sc = scenario.load(args.scenario)
-    if args.out:
-        from backend.services.record import record
+    return report_sim(args, sim.simulate(sc, cycle_override=args.cycle, duration_s=args.duration, progress=_progress))
 
-        if not args.out.endswith(".mcap"):
-            raise ValueError(f"--out {args.out}: the archive is an MCAP file (FILE.mcap)")
-        if args.cycle:
-            sc = sc.model_copy(update={"cycle": args.cycle, "profile": None})
-        _, result = record(sc, args.out, args.duration)
-    else:
-        result = sim.simulate(sc, cycle_override=args.cycle, duration_s=args.duration, progress=_progress)
+
+def report_sim(args, result) -> int:
+    """`til sim`'s output for a finished run: the plot, the summary (JSON or text)."""
+    from rt_worker.analysis import driveline_validity as dv
+
     if args.plot:
         from rt_worker.plot import plot_run
 
@@ -61,7 +60,7 @@ def cmd_sim(args) -> int:
             print(f"    {line}")
         if args.plot:
             print(f"  plot: {args.plot}")
-        if args.out:
+        if getattr(args, "out", None):
             print(f"  archive: {args.out}")
     return 0
 
@@ -83,17 +82,20 @@ def cmd_bench(args) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
+def root_parser():
+    """The `til` parser and its subcommand list, for this module and for til_cli."""
     p = argparse.ArgumentParser(prog="til", description="Transmission-in-the-loop test cell")
-    sub = p.add_subparsers(dest="command", required=True)
-    s = sub.add_parser("sim", help="run a scenario headless in batch")
+    return p, p.add_subparsers(dest="command", required=True)
+
+
+def add_commands(sub) -> dict[str, argparse.ArgumentParser]:
+    """The worker side's commands; returns the `sim` parser (til_cli gives it the backend's --out)."""
+    s = sim_parser = sub.add_parser("sim", help="run a scenario headless in batch")
     s.add_argument("scenario", help="library name (see `til scenarios`) or a scenario YAML file")
     s.add_argument("--cycle", help="put this drive cycle (library name or CSV) into the scenario")
     s.add_argument("--duration", type=float, help="simulated time [s] (default: the scenario's)")
     s.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     s.add_argument("--plot", metavar="FILE.png", help="draw the run's overview figure")
-    s.add_argument("--out", metavar="FILE.mcap", help="also archive the run at the worker's full rate, in the "
-                                                     "backend's MCAP format (through the worker's loop)")
     s.set_defaults(func=cmd_sim)
     s = sub.add_parser("scenarios", help="list the scenario library")
     s.set_defaults(func=cmd_scenarios)
@@ -105,16 +107,21 @@ def build_parser() -> argparse.ArgumentParser:
     etp_commands.add_parser(sub)
     calibration_commands.add_parser(sub)
     worker_commands.add_parser(sub)
-    from backend import serve  # the backend is its own package; `til serve` is one more command of the same CLI
+    warm.add_parser(sub)
+    return {"sim": sim_parser}
 
-    serve.add_parser(sub)
+
+def build_parser() -> argparse.ArgumentParser:
+    p, sub = root_parser()
+    add_commands(sub)
     return p
 
 
-def main(argv=None) -> int:
+def main(argv=None, parser: argparse.ArgumentParser | None = None) -> int:
+    """Run one command of `parser` (default: the worker side's), bad input as one line and exit code 2."""
     from rt_worker.scenario import ScenarioError
 
-    args = build_parser().parse_args(argv)
+    args = (parser or build_parser()).parse_args(argv)
     try:
         return args.func(args)
     except (ScenarioError, ParamError, CycleError, FileNotFoundError) as e:

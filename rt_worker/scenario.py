@@ -16,6 +16,7 @@ from rt_worker.cycles import CycleError, DriveCycle, load_cycle
 from rt_worker.model import side
 from rt_worker.params import MAPS_DIR
 from rt_worker.safety import Limit, check_output_hold
+from rt_worker.worker.contract import SETTABLE
 
 SCENARIO_DIR = MAPS_DIR / "scenarios"
 SELECTOR = {"P": 0.0, "R": 1.0, "N": 2.0, "D": 3.0}
@@ -76,10 +77,9 @@ class Schedules(Strict):
     @classmethod
     def _ok(cls, v: Points, info):
         _check_points(v, info.field_name)
-        if info.field_name != "grade_pct" and any(not 0.01 <= p[1] <= 1.5 for p in v):
-            raise ValueError(f"{info.field_name}: peak mu must lie in 0.01..1.5")
-        if info.field_name == "grade_pct" and any(abs(p[1]) > 40.0 for p in v):
-            raise ValueError("grade_pct: grade must lie within +-40 %")
+        lim = SETTABLE[info.field_name]  # the bounds a run can be set to, too
+        if any(not lim.low <= p[1] <= lim.high for p in v):
+            raise ValueError(f"{info.field_name}: values must lie in {lim.low:g}..{lim.high:g} [{lim.unit}]")
         return v
 
 

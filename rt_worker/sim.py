@@ -184,7 +184,14 @@ def finish_half(ms, sp, st, b, tick, row):
     safety.settle(sp, st, b.setp, b.meas)
 
 
-@njit(cache=True)
+# _nrt=False: no numba runtime in the tick. Every namedtuple field or array bound to a name inside the loop
+# cost an atomic incref/decref pair that numba's pruner could not remove across the tick's branches: 271 pairs
+# a tick, half of its 2.2 us (issue 13, counted with gdb). The tick allocates nothing, so it needs no runtime,
+# and an allocation added to it now fails to compile instead of slowing the loop. worker/ticks.py likewise.
+NO_NRT = {"cache": True, "_nrt": False}
+
+
+@njit(**NO_NRT)
 def run_ticks(mp, ms, prog, bp, ps, sp, st, can_e, can_t, b, tick0, n, decim, trace, row0, row):
     """Advance up to n ticks from tick0; every `decim`-th tick goes into trace[row0 + k]. Stops early once a
     safe stop has brought the bench to (measured) rest. Returns (ticks run, rows written)."""

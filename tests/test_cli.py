@@ -6,7 +6,7 @@ import sys
 
 
 def til(*args):
-    return subprocess.run([sys.executable, "-m", "rt_worker.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "til_cli", *args], capture_output=True, text=True,
                           timeout=600)
 
 

@@ -43,7 +43,7 @@ def test_readme_names_both_targets():
 
 def test_pyproject_declares_til_console_script():
     data = tomllib.loads((ROOT / "pyproject.toml").read_text())
-    assert data["project"]["scripts"]["til"] == "rt_worker.cli:main"
+    assert data["project"]["scripts"]["til"] == "til_cli:main"
 
 
 def test_docker_compose_validates():

@@ -66,11 +66,11 @@ from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
 from rt_worker.signals import N_CHANNELS, SIGNALS, TRACE_DTYPE
 from rt_worker.worker.can_bus import TRACE_DTYPE as CAN_DTYPE
+from rt_worker.worker.contract import TICK_HZ, TICK_PERIOD_S
 
 FORMAT = "til-archive/1"
-TICK_HZ = 4000
-TICK_S = 250e-6
-TICK_NS = 250_000
+TICK_S = TICK_PERIOD_S
+TICK_NS = round(TICK_PERIOD_S * 1e9)
 CDR_HEADER = b"\x00\x01\x00\x00"  # CDR_LE encapsulation, options 0
 
 # Hz per topic, for long cycles (a full FTP-75 ~190 MB): input_dyno (air-gap and shaft torque, crank angle)

@@ -106,8 +106,8 @@ from typing import Any
 import numpy as np
 
 from rt_worker.signals import N_CHANNELS, NAMES, SIGNALS
+from rt_worker.worker.contract import TICK_HZ
 
-TICK_HZ = 4000
 _TIME_COL = NAMES.index("time_s")
 _COL = {n: i for i, n in enumerate(NAMES)}
 _SIG = {s.name: s for s in SIGNALS}

@@ -35,12 +35,12 @@ from backend.services.estop import EstopLatch
 from backend.services.rerun_sink import RerunSink
 from backend.services.worker_link import WorkerLink, WorkerUnavailable
 from rt_worker.signals import N_CHANNELS
+from rt_worker.worker import contract as c
+from rt_worker.worker.contract import RUN_ACTIVE as ACTIVE
+from rt_worker.worker.contract import RUN_ENDED as ENDED
 from rt_worker.worker.ipc import MAX_MESSAGE_BYTES
 
 DISK_CHECK_BLOCKS = 40  # during a run, free disk is looked at once per 40 blocks (1 s of simulated time)
-
-ACTIVE = ("loading", "ready", "running", "stopping")
-ENDED = ("finished", "aborted", "faulted", "failed")
 
 
 def finite(x):
@@ -149,20 +149,22 @@ class RunManager:
 
     def _load_and_start(self, row: RunRow) -> None:
         try:
-            reply = self.link.call("load", timeout_s=self.load_timeout_s, scenario=row.scenario, clock=row.clock,
-                                   duration_s=row.duration_s, run_id=row.id)
-            if not reply["ok"]:
-                return self._fail(row.id, f"worker refused the scenario: {reply['error']}")
+            try:
+                loaded = self.link.call(c.Load(scenario=row.scenario, clock=row.clock, duration_s=row.duration_s,
+                                               run_id=row.id), timeout_s=self.load_timeout_s)
+            except c.Refused as e:
+                return self._fail(row.id, f"worker refused the scenario: {e}")
             if self._cancelled(row.id):
                 return
-            self._open_archive(row, reply["trace_seq"])
+            self._open_archive(row, loaded.trace_seq)
             if self._cancelled(row.id):
                 return
-            reply = self.link.call("start", timeout_s=5.0)
-            if not reply["ok"]:
+            try:
+                self.link.call(c.Start(), timeout_s=5.0)
+            except c.Refused as e:
                 if self._cancelled(row.id):
                     return
-                return self._fail(row.id, f"worker refused to start: {reply['error']}")
+                return self._fail(row.id, f"worker refused to start: {e}")
             self._update(row.id, started_at=now())
         except WorkerUnavailable as e:
             self._fail(row.id, str(e))
@@ -201,8 +203,8 @@ class RunManager:
             why = run.cancel
         if why is None:
             return False
-        with contextlib.suppress(WorkerUnavailable):  # the worker unloads (its stop/e-stop may have done it)
-            self.link.priority_call("stop", reason=why)
+        with contextlib.suppress(WorkerUnavailable, c.Refused):  # the worker unloads (its stop/e-stop may have)
+            self.link.priority_call(c.Stop(reason=why))
         with self._lock:
             if self.active is run:
                 self._close(run, None, why, state="aborted")
@@ -217,9 +219,12 @@ class RunManager:
                 raise Conflict(f"run {run_id} is not in progress")
             if run.state in ("loading", "ready"):
                 run.cancel = run.cancel or f"{why} before the start"
+        state = None
         try:
-            reply = self.link.priority_call("stop", reason=why, user=user)
-            ok, detail = reply["ok"], reply.get("error") or ("start cancelled" if reply.get("cancelled") else "")
+            reply = self.link.priority_call(c.Stop(reason=why, user=user))
+            ok, state, detail = True, reply.state, "start cancelled" if reply.cancelled else ""
+        except c.Refused as e:
+            ok, detail = False, str(e)
         except WorkerUnavailable as e:
             if run.cancel is None:
                 raise
@@ -229,7 +234,7 @@ class RunManager:
             self._update(run_id, stopped_by=user)
         elif run.cancel is None and "no run in progress" not in detail:
             raise Conflict(detail)
-        return {"run": run_id, "effective": bool(ok or run.cancel), "state": None if not ok else reply.get("state"),
+        return {"run": run_id, "effective": bool(ok or run.cancel), "state": state,
                 "detail": detail, "latched": self.latch.latched}
 
     def estop(self, user: str) -> dict:
@@ -243,9 +248,10 @@ class RunManager:
                 run.cancel = run.cancel or why
         state = None
         try:
-            reply = self.link.priority_call("estop", timeout_s=1.0, reason=why, user=user)
-            effective, state = bool(reply["ok"]), reply.get("state")
-            detail = reply.get("effect") or reply.get("error", "")
+            reply = self.link.priority_call(c.Estop(reason=why, user=user), timeout_s=1.0)
+            effective, state, detail = True, reply.state, reply.effect
+        except c.Refused as e:
+            effective, detail = False, str(e)
         except WorkerUnavailable as e:
             # zmq still holds the message for the worker: it acts on it as soon as it reads its socket
             effective, detail = False, f"not acknowledged: {e}; latched, no run will start"
@@ -263,7 +269,7 @@ class RunManager:
                 raise Conflict(f"run {self.active.id} is {self.active.state}: reset once the bench is at rest")
         if not self.latch.latched:
             raise Conflict("the e-stop is not latched")
-        self.link.priority_call("reset", user=user)  # WorkerUnavailable: 503, the latch stays
+        self.link.priority_call(c.Reset(user=user))  # WorkerUnavailable: 503, the latch stays
         was = self.latch.reset(user)
         self.hub.publish_message({"type": "estop", **self.latch.view()})
         return {"was": was, **self.latch.view()}
@@ -273,10 +279,12 @@ class RunManager:
             run = self.active
             if run is None or run.id != run_id or run.state not in ("ready", "running"):
                 raise Conflict(f"run {run_id} is not running: values can be changed during a run only")
-        reply = self.link.call("set", timeout_s=2.0, name=name, value=value, user=user)
-        self._action(run_id, user, "set", {"name": name, "value": value, "ok": reply["ok"]})
-        if not reply["ok"]:
-            raise Conflict(reply["error"])
+        try:
+            self.link.call(c.Set(name=name, value=value, user=user), timeout_s=2.0)
+        except c.Refused as e:
+            self._action(run_id, user, "set", {"name": name, "value": value, "ok": False})
+            raise Conflict(str(e)) from None
+        self._action(run_id, user, "set", {"name": name, "value": value, "ok": True})
         return {"name": name, "value": value}
 
     def live_info(self, run_id: str) -> dict | None:
@@ -315,7 +323,7 @@ class RunManager:
             run.pending.clear()
         self.hub.publish_message({"type": "event", "event": {"type": "error", "error": f"archive failed: {why}"}})
         with contextlib.suppress(WorkerUnavailable):
-            self.link.priority_call("stop", reason=f"archive failed: {why}")
+            self.link.priority_call(c.Stop(reason=f"archive failed: {why}"))
 
     def _file(self, kind: str, header: dict, data) -> None:
         with self._lock:
@@ -355,13 +363,14 @@ class RunManager:
         if kind == "state":
             # an end state is filed with the summary that follows it (_close): a run is never seen ended
             # without its summary
-            if ev["to"] not in ENDED:
-                run.state = ev["to"]
-                self._update(run.id, state=ev["to"], reason=ev.get("reason", ""))
-                self.hub.publish_message({"type": "run", "id": run.id, "state": ev["to"], "reason": ev.get("reason"),
+            st = c.parse_event(ev)
+            if st.to not in ENDED:
+                run.state = st.to
+                self._update(run.id, state=st.to, reason=st.reason)
+                self.hub.publish_message({"type": "run", "id": run.id, "state": st.to, "reason": st.reason,
                                           "scenario": run.scenario, "clock": run.clock})
             else:
-                self._update(run.id, reason=ev.get("reason", ""))
+                self._update(run.id, reason=st.reason)
         elif kind == "alarm":
             run.alarms.append(ev)
             self.hub.publish_message(ev)

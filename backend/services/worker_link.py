@@ -5,7 +5,8 @@ Threads, each with one job, so that no request handler ever touches a socket by 
   the order the worker sent them;
 - the keeper sends the heartbeat the worker's watchdog waits for, and finds out when the worker is gone:
   the spawned process exited (it knows at once, with the exit code), or a remote one stopped answering.
-Commands (load, start, stop, set, status) go through `call`, serialised by a lock (a zmq socket must not be
+Commands (load, start, stop, set, status: the typed models of rt_worker/worker/contract.py, answered by their typed
+replies) go through `call`, serialised by a lock (a zmq socket must not be
 used by two threads at once). The e-stop (and a stop) has a socket and a lock of its own (`priority_call`):
 a load that compiles for a minute holds the command lock, and an e-stop must never wait behind it.
 
@@ -28,6 +29,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from rt_worker.worker import contract as c
 from rt_worker.worker import link_keys
 from rt_worker.worker.ipc import WorkerClient
 
@@ -101,9 +103,9 @@ class WorkerLink:
                 stdout=log, stderr=log, stdin=subprocess.DEVNULL)
             log.close()
         with self._lock, self._priority_lock:
-            for c in (self.client, self.priority):
-                if c is not None:
-                    c.close()
+            for old in (self.client, self.priority):
+                if old is not None:
+                    old.close()
             self.client = WorkerClient(self.command_address, self.trace_address, timeout_s=2.0, keys=self.keys)
             self.priority = WorkerClient(self.command_address, None, timeout_s=2.0, keys=self.keys)
         self.lost_reason = None
@@ -148,7 +150,7 @@ class WorkerLink:
             if self.proc is not None and self.proc.poll() is not None:
                 return False
             try:
-                self.call("heartbeat", timeout_s=0.5)
+                self.call(c.Heartbeat(), timeout_s=0.5)
                 return True
             except WorkerUnavailable:
                 continue
@@ -160,7 +162,7 @@ class WorkerLink:
         self._stop.set()
         with contextlib.suppress(WorkerUnavailable):
             if self.connected:
-                self.priority_call("shutdown", timeout_s=1.0)
+                self.priority_call(c.Shutdown(), timeout_s=1.0)
         for t in self._threads:
             t.join(timeout=3.0)
         if self.proc is not None:
@@ -185,26 +187,27 @@ class WorkerLink:
 
     # -- commands -------------------------------------------------------------------------------------
 
-    def call(self, cmd: str, timeout_s: float = 2.0, **args) -> dict:
-        """The worker's reply (ok true or false); WorkerUnavailable when there is none."""
-        return self._call(self._lock, "client", cmd, timeout_s, args)
+    def call(self, command: c.Command, timeout_s: float = 2.0) -> c.Reply:
+        """The worker's typed reply; contract.Refused when it refused (ok false), WorkerUnavailable when there
+        is no reply."""
+        return self._call(self._lock, "client", command, timeout_s)
 
-    def priority_call(self, cmd: str, timeout_s: float = 1.0, **args) -> dict:
+    def priority_call(self, command: c.Command, timeout_s: float = 1.0) -> c.Reply:
         """e-stop and stop: their own socket and lock, never behind a load or a status."""
-        return self._call(self._priority_lock, "priority", cmd, timeout_s, args)
+        return self._call(self._priority_lock, "priority", command, timeout_s)
 
-    def _call(self, lock: threading.Lock, client: str, cmd: str, timeout_s: float, args: dict) -> dict:
+    def _call(self, lock: threading.Lock, client: str, command: c.Command, timeout_s: float) -> c.Reply:
         with lock:
             sock = getattr(self, client)
             if sock is None:
                 raise WorkerUnavailable("no worker connected")
             sock.timeout_s = timeout_s
             try:
-                reply = sock.call(cmd, **args)
+                reply = sock.send(command)
             except TimeoutError:
-                raise WorkerUnavailable(f"the worker did not answer '{cmd}' within {timeout_s} s") from None
+                raise WorkerUnavailable(f"the worker did not answer '{command.cmd}' within {timeout_s} s") from None
         self.last_answer = time.monotonic()
-        return reply
+        return c.parse_reply(command, reply)
 
     # -- threads --------------------------------------------------------------------------------------
 
@@ -232,7 +235,7 @@ class WorkerLink:
             if self._lock.locked():  # a long call (a load that compiles) is in flight: it proves life itself
                 continue
             try:
-                self.call("heartbeat", timeout_s=max(self.heartbeat_s, 0.5))
+                self.call(c.Heartbeat(), timeout_s=max(self.heartbeat_s, 0.5))
                 self.connected = True
             except WorkerUnavailable:
                 if self.connected and time.monotonic() - self.last_answer > self.lost_after_s:

@@ -2,7 +2,7 @@
 // and the one live WebSocket every view's state comes from.
 
 import { api, getToken, setToken, setUnauthorizedHandler } from "./api.js";
-import { $, $$, ACTIVE_STATES, clearMsg, showError, STATE_CLASS } from "./dom.js";
+import { $, $$, ACTIVE_STATES, clearMsg, setContract, showError, stateClass } from "./dom.js";
 import { LiveSocket } from "./live-socket.js";
 import { addAlarm, applyRole, emit, on, restOf, setEstop, setRun, state } from "./store.js";
 import * as calibration from "./views/calibration.js";
@@ -89,7 +89,7 @@ async function resetEstop() {
 function renderRun(run) {
   const b = $("#run-badge");
   if (!run) return;
-  b.className = `badge ${STATE_CLASS[run.state] || "st-idle"}`;
+  b.className = `badge ${stateClass(run.state)}`;
   b.dataset.state = run.state;
   b.textContent = `${run.scenario || run.scenario_name || "run"}: ${run.state}${run.reason ? ` — ${run.reason}` : ""}`;
   b.title = `run ${run.id}`;
@@ -222,6 +222,11 @@ async function start() {
       "no charts. The E-stop and the run controls still work.");
     window.uPlot = function NoPlot() { this.setData = this.setSize = this.destroy = () => {}; }; // views keep working
     window.uPlot.paths = {};
+  }
+  try {
+    setContract(await api("/contract"));
+  } catch (e) {
+    banner("bad", `Cannot read the worker contract (run states, settable ranges): ${e.message}`);
   }
   try {
     for (const s of await api("/signals")) state.signals.set(s.name, s);

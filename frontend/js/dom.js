@@ -57,15 +57,30 @@ export function clearMsg(box) {
   box.textContent = "";
 }
 
-// Run states -> CSS class; text is always shown beside the colour (colour alone is not enough to read).
-export const STATE_CLASS = {
-  loading: "st-busy", ready: "st-busy", running: "st-run", stopping: "st-warn",
-  finished: "st-done", aborted: "st-bad", faulted: "st-bad", failed: "st-bad",
-};
-export const ACTIVE_STATES = new Set(["loading", "ready", "running", "stopping"]);
+// The worker/backend contract (GET /api/contract: run states, settable values and their ranges, the tick
+// period), read once by app.js before any view starts; nothing here repeats what it says.
+export const contract = { run_state_kind: {}, settable: [], tick_period_s: null };
+export const ACTIVE_STATES = new Set();
+
+export function setContract(c) {
+  Object.assign(contract, c);
+  ACTIVE_STATES.clear();
+  for (const s of c.run_active) ACTIVE_STATES.add(s);
+}
+
+// A unit as shown: the schema's "-" (dimensionless) as an en dash.
+export function displayUnit(unit) {
+  return unit === "-" ? "–" : unit;
+}
+
+// Run state -> CSS class; text is always shown beside the colour (colour alone is not enough to read).
+export function stateClass(state) {
+  const kind = contract.run_state_kind[state];
+  return kind ? `st-${kind}` : "st-idle";
+}
 
 export function stateBadge(state, reason = "") {
-  return el("span", { class: `state ${STATE_CLASS[state] || "st-idle"}`, title: reason || null,
+  return el("span", { class: `state ${stateClass(state)}`, title: reason || null,
     dataset: { state: state || "" } }, state || "—");
 }
 

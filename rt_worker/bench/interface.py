@@ -35,9 +35,64 @@ N_MEASUREMENTS = 7
 
 
 class Bench(ABC):
-    """A test bed as the model side sees it: write setpoints, advance one tick, read measurements."""
+    """A test bed as the worker's tick loop sees it (worker/runner.py). Adapters are chosen by name
+    (worker/bench_adapters.py: built-ins `inprocess` and `udp`, others through the `til.benches` entry-point
+    group); the loop never asks which one it has. A factory gets the run's BenchSettings and returns one.
+
+    Life of an adapter, once per run:
+      connect(s, can)   at load: set the bench up for Simulation s (a remote bench: handshake and init);
+                        `can` is the ECU's bus, which a TCU on the bench side must share
+      warm_up()         at start, before the first paced tick: a remote bench proves it answers in time
+      exchange(...)     every tick, between the model half and the finish half (the tick order of sim.run_ticks)
+      end()             after the last tick (the closing safe stop included): the bench's own report
+      close()           always, also after a failed load
+
+    Class attributes the loop reads:
+      in_process_plant  True only for this process's compiled SimulatedBench (s.params.bench, s.ps): the batch
+                        clock then runs whole blocks of the til-sim step (sim.run_ticks) without calling exchange
+      remote_tcu        True: the TCU lives with the bench, so the ECU's CAN bus must leave this process
+                        (not python-can's `virtual`); False: the adapter runs the TCU's CAN node itself
+    """
+
+    in_process_plant = False
+    remote_tcu = True
 
     @abstractmethod
-    def exchange(self, setpoints: np.ndarray, can_to_tcu: np.ndarray, measurements: np.ndarray,
-                 can_from_tcu: np.ndarray) -> None:
-        """Send this tick's setpoints and ECU CAN signals; fill in the measurements and TCU signals."""
+    def connect(self, s, can) -> None:
+        """Set up for the run of Simulation s, whose ECU is on CAN bus `can` (a worker.can_bus.BusConfig)."""
+
+    def warm_up(self) -> None:  # noqa: B027 - optional: a bench in this process needs none
+        """Before the first paced tick; raise (a clear message) if the bench cannot keep the tick rate."""
+
+    @abstractmethod
+    def exchange(self, tick: int, b, row: np.ndarray) -> bool:
+        """One tick: send b.setp (N_SETPOINTS, the model half's setpoints); fill b.meas (N_MEASUREMENTS) and the
+        sim.BENCH_CHANNELS of the trace row. An in-process bench also runs the TCU's CAN node and the TCU
+        emulation signals b.tcu_rx / b.tcu_tx. False: no answer this tick (b.meas keeps the last one)."""
+
+    @property
+    def link_failed(self) -> bool:
+        """True once the link is lost for good: the loop stops calling exchange and faults the run."""
+        return False
+
+    @property
+    def failure(self) -> str | None:
+        """Why the link failed (for the run's end state), None while it has not."""
+        return None
+
+    @property
+    def tcu_stats(self) -> dict | None:
+        """The TCU's CAN counters (its node's stats), wherever the TCU runs; None if unknown."""
+        return None
+
+    def end(self) -> dict:
+        """After the last tick: the bench's own end report (kept as WorkerRun.bench_report)."""
+        return {}
+
+    def summary(self) -> dict:
+        """Items for the run summary: a bench that holds its own plant gives what the model side cannot know
+        (energy_balance_error, energy_j, final_gear; None if unknown) and its link counters ("bench_link")."""
+        return {}
+
+    def close(self) -> None:  # noqa: B027 - optional: not every bench holds resources
+        """Release sockets and CAN nodes; called once, after end() or after a failed load."""

@@ -1,8 +1,9 @@
 """`til worker-bench`: lateness of the real-time loop, FTP-75 with trace publishing and CAN active, for the
 in-process and the UDP bench, against a baseline measured in the same run.
 
-- baseline: the same busy-wait pacing on the same pinned core with no work at all: what the VM itself
-  does to a spinning thread (its stalls are not the worker's).
+- baseline / baseline_after: the compiled loop's own pacing (worker/paced.py) on the same pinned core with no
+  work at all, before and after the runs: what the VM itself does to a spinning thread (its stalls are not the
+  worker's).
 - inprocess / udp: `WorkerRun` on the realtime clock, FTP-75 for `duration_s`, trace blocks published over
   ZeroMQ to a draining consumer process, CAN frames on `virtual` (in-process) or `udp_multicast` (UDP
   bench, TCU node in the bench process). The UDP run tolerates up to max_lost replies in a row so that a
@@ -19,10 +20,13 @@ import subprocess
 import sys
 import time
 
+import numpy as np
+
 from rt_worker import scenario
 from rt_worker.benchmark import machine_info
+from rt_worker.worker import paced
 from rt_worker.worker.can_bus import BusConfig
-from rt_worker.worker.clock import PERIOD_NS, Lateness, RealtimeSetup, busy_wait_until
+from rt_worker.worker.clock import PERIOD_NS, Lateness, RealtimeSetup
 from rt_worker.worker.ipc import TracePublisher
 from rt_worker.worker.runner import WorkerRun
 
@@ -52,12 +56,13 @@ def _machine_part(fn):
 
 
 def baseline(duration_s: float) -> dict:
+    """The compiled loop's pacing and recording (worker/paced.py) with no work, on the same pinned core."""
     lat = Lateness()
+    counters, ts = lat.counters(), np.zeros(2, dtype=np.int64)
+    paced.empty_loop(1, counters.copy(), lat.bins.copy(), ts, PERIOD_NS)   # compiled (or loaded) before it counts
     with RealtimeSetup() as rt:
-        nxt = time.perf_counter_ns()
-        for _ in range(int(duration_s * 1e9 / PERIOD_NS)):
-            lat.add(busy_wait_until(nxt) - nxt)
-            nxt += PERIOD_NS
+        paced.empty_loop(int(duration_s * 1e9 / PERIOD_NS), counters, lat.bins, ts, PERIOD_NS)
+    lat.load(counters)
     return {"timing": lat.summary(), "setup": rt.notes}
 
 
@@ -113,6 +118,8 @@ def run_benchmark(duration_s: float = 60.0, baseline_s: float = 20.0, max_lost: 
     for bench in ("inprocess", "udp"):
         log(f"{bench}: FTP-75, {duration_s:.0f} s real time, trace published, CAN active")
         out[bench] = _machine_part(lambda b=bench: realtime_run(b, duration_s, max_lost))
+    log(f"baseline after: {baseline_s:.0f} s")
+    out["baseline_after"] = _machine_part(lambda: baseline(baseline_s))
     out["machine"] = machine_info()
     out["command"] = f"til worker-bench --duration {duration_s:g} --baseline {baseline_s:g}"
     return out

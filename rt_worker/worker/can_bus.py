@@ -61,17 +61,44 @@ class BusConfig:
 
     @classmethod
     def parse(cls, text: str) -> BusConfig:
-        """From "interface" or "interface:channel": "virtual", "udp_multicast:239.74.163.2", "socketcan:can0"."""
-        interface, colon, channel = str(text).strip().partition(":")  # first colon only: IPv6 groups have more
+        """From "interface[:channel][,key=value...]", for any interface python-can knows: "virtual",
+        "udp_multicast:239.74.163.2", "socketcan:can0", "pcan:PCAN_USBBUS1,bitrate=500000",
+        "vector:0,app_name=CANalyzer,bitrate=500000". Values that read as integers, floats or true/false become
+        those (python-can wants bitrate=500000 as an int); the rest stay strings."""
+        head, *pairs = str(text).strip().split(",")
+        interface, colon, channel = head.partition(":")  # first colon only: IPv6 groups have more
         if interface not in can.VALID_INTERFACES:
             known = ", ".join(sorted(can.VALID_INTERFACES))
             raise ValueError(f"CAN bus {text!r}: unknown interface {interface!r} (python-can knows: {known})")
         if colon and (not channel or channel != channel.strip()):
             raise ValueError(f"CAN bus {text!r}: empty or padded channel after ':'")
-        return cls(interface, channel or None)
+        options = {}
+        for pair in pairs:
+            key, eq, value = pair.partition("=")
+            if not eq or not key.isidentifier() or not value or value != value.strip():
+                raise ValueError(f"CAN bus {text!r}: options are key=value after commas, not {pair!r}")
+            if key in ("interface", "channel") or key in options:
+                raise ValueError(f"CAN bus {text!r}: {key!r} given twice (the channel goes after ':')")
+            options[key] = _option_value(value)
+        bitrate = options.get("bitrate")
+        if bitrate is not None and (not isinstance(bitrate, int) or isinstance(bitrate, bool) or bitrate <= 0):
+            raise ValueError(f"CAN bus {text!r}: bitrate must be a positive integer [bit/s], not {bitrate!r}")
+        return cls(interface, channel or None, options)
 
     def __str__(self) -> str:
-        return self.interface if self.channel is None else f"{self.interface}:{self.channel}"
+        """The text parse() reads back into this config."""
+        head = self.interface if self.channel is None else f"{self.interface}:{self.channel}"
+        return ",".join([head, *(f"{k}={v}" for k, v in self.options.items())])
+
+
+def _option_value(text: str):
+    """A python-can keyword argument's value from the command line: int, float, bool, else the string."""
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return {"true": True, "false": False}.get(text.lower(), text)
 
 
 class CanNode:

@@ -59,6 +59,15 @@ class Lateness:
         if work_ns > self.work_max_ns:
             self.work_max_ns = work_ns
 
+    def counters(self) -> np.ndarray:
+        """The counters as the compiled loop keeps them (worker/paced.py L_*), bins shared: it records into this
+        object's own histograms and `load` takes the counters back."""
+        return np.array([self.ticks, self.max_ns, self.overruns, self.stalls, self._late_prev, self.work_max_ns],
+                        dtype=np.int64)
+
+    def load(self, lat: np.ndarray) -> None:
+        self.ticks, self.max_ns, self.overruns, self.stalls, self._late_prev, self.work_max_ns = (int(x) for x in lat)
+
     @staticmethod
     def _quantiles_us(bins, qs) -> list[float | None]:
         cum = np.cumsum(bins)

@@ -78,7 +78,7 @@ def cmd_bench_server(args) -> int:
 
     can = BusConfig.parse(args.can)
     if args.can_port is not None:
-        can = BusConfig(can.interface, can.channel, {"port": args.can_port})
+        can = BusConfig(can.interface, can.channel, {**can.options, "port": args.can_port})
     return udp_bench.main(_addr(args.address), args.key_file or udp_bench.DEFAULT_KEY_FILE, can, _peer(args.peer),
                           args.drop_after_ticks, args.link_timeout)
 
@@ -96,11 +96,16 @@ def add_parser(sub) -> None:
     s.add_argument("--clock", choices=("realtime", "stepped", "batch"), default="realtime",
                    help="realtime: paced at 250 us; stepped: the same loop unpaced; batch: as fast as possible")
     s.add_argument("--duration", type=float, help="simulated seconds (default: the scenario's)")
-    s.add_argument("--bench", choices=("inprocess", "udp"), default="inprocess")
+    s.add_argument("--bench", default="inprocess", metavar="NAME",
+                   help="bench adapter: inprocess (the simulated plant here), udp (til bench-server or a gateway "
+                        "speaking docs/bench-protocol.md), or one an installed package registers in the "
+                        "'til.benches' entry-point group")
     s.add_argument("--bench-address", help="HOST:PORT of `til bench-server` (default 127.0.0.1:47600)")
     s.add_argument("--bench-key-file", help="a copy of the bench server's link key (default data/bench.key)")
-    s.add_argument("--can", help="CAN bus for ECU<->TCU, python-can interface[:channel] (default: virtual "
-                                 "in-process; udp_multicast with --bench udp; socketcan:can0 for a real TCU)")
+    s.add_argument("--can", metavar="INTERFACE[:CHANNEL][,KEY=VALUE...]",
+                   help="CAN bus for ECU<->TCU, any python-can interface by name, with can.Bus's options: "
+                        "socketcan:can0, pcan:PCAN_USBBUS1,bitrate=500000, vector:0,bitrate=500000, kvaser:0, "
+                        "udp_multicast (default: virtual in-process; udp_multicast with --bench udp)")
     s.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     s.add_argument("--serve", action="store_true", help="take commands from a backend over ZeroMQ")
     s.add_argument("--command-address", default="tcp://127.0.0.1:5555")
@@ -119,8 +124,8 @@ def add_parser(sub) -> None:
                                       "(default data/bench.key)")
     s.add_argument("--peer", help="HOST[:PORT]: the only address heard (default: any key holder between runs, "
                                   "during a run the one that set it up)")
-    s.add_argument("--can", default="udp_multicast", help="the TCU's CAN bus, python-can interface[:channel] "
-                                                          "(never taken from the network)")
+    s.add_argument("--can", default="udp_multicast", metavar="INTERFACE[:CHANNEL][,KEY=VALUE...]",
+                   help="the TCU's CAN bus, as til worker --can (never taken from the network)")
     s.add_argument("--can-port", type=int, help="udp_multicast's UDP port (default python-can's)")
     s.add_argument("--drop-after-ticks", type=int, help="fault injection: stop answering after N ticks of a run")
     s.add_argument("--link-timeout", type=float, default=0.2, help="drop a run after this many seconds without "

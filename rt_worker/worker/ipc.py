@@ -4,8 +4,8 @@ PUSH/PULL.
 Commands: one request -> one reply.
     request  {"id": <any, echoed>, "cmd": "<name>", ...args}
     reply    {"id": ..., "ok": true, ...result}  or  {"id": ..., "ok": false, "error": "<message>"}
-The arguments are validated by the pydantic models in COMMANDS before the worker's handler sees them, so
-a bad request changes nothing.
+The commands and replies are the typed models of rt_worker/worker/contract.py: a request is validated by its
+command's model before the worker's handler sees it, so a bad request changes nothing.
 
 Trace: multipart [b"trace", header JSON, raw float64 rows] with header {"seq", "n_rows", "t0", "schema",
 "n_channels", "run", "wall_time"}; CAN frames: [b"can", header JSON {"run", "n"}, raw can_bus.TRACE_DTYPE rows];
@@ -29,14 +29,15 @@ import itertools
 import json
 import time
 from collections.abc import Callable
-from typing import Any, ClassVar, Literal
+from typing import Any
 
 import numpy as np
 import zmq
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ValidationError
 
 from rt_worker.signals import CH, N_CHANNELS, NAMES, TRACE_DTYPE
 from rt_worker.worker import link_keys
+from rt_worker.worker.contract import COMMANDS, Command
 from rt_worker.worker.link_keys import LinkKeys
 
 COMMAND_ADDRESS = "tcp://127.0.0.1:5555"
@@ -55,74 +56,6 @@ SCHEMA_ID = hashlib.sha256("\n".join(NAMES).encode()).hexdigest()[:16]
 
 
 # ---------------------------------------------------------------------------------------------- commands
-
-
-class Command(BaseModel):
-    # strict: a JSON string "1.5" for a float is a client bug, not something to coerce;
-    # extra="forbid": a misspelt argument is an error instead of a silently ignored key
-    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
-    cmd: ClassVar[str]
-
-
-class Load(Command):
-    cmd: ClassVar[str] = "load"
-    scenario: str | dict
-    clock: Literal["realtime", "stepped", "batch"] = "realtime"
-    duration_s: float | None = Field(None, gt=0, allow_inf_nan=False)
-    bench: Literal["inprocess", "udp"] = "inprocess"
-    run_id: str | None = Field(None, max_length=100)
-
-
-class Start(Command):
-    cmd: ClassVar[str] = "start"
-
-
-class Stop(Command):
-    cmd: ClassVar[str] = "stop"
-    reason: str = "operator"
-    user: str | None = None
-
-
-class Estop(Command):
-    """Effective in every state: a running run makes its fast stop, a loaded one is unloaded, a start in
-    the same batch is cancelled; and it latches: load and start are refused until `reset`."""
-
-    cmd: ClassVar[str] = "estop"
-    reason: str = "operator"
-    user: str | None = None
-
-
-class Reset(Command):
-    """Clears a latched e-stop (the backend audits who did it)."""
-
-    cmd: ClassVar[str] = "reset"
-    user: str | None = None
-
-
-class Set(Command):
-    """A schedule value change during a run ("grade_pct", "mu_left", ...); the worker decides which
-    names it accepts and raises ValueError for the others."""
-
-    cmd: ClassVar[str] = "set"
-    name: str = Field(min_length=1)
-    value: float = Field(allow_inf_nan=False)  # a NaN grade or mu would poison the model state
-    user: str | None = None
-
-
-class Status(Command):
-    cmd: ClassVar[str] = "status"
-
-
-class Heartbeat(Command):
-    cmd: ClassVar[str] = "heartbeat"
-
-
-class Shutdown(Command):
-    cmd: ClassVar[str] = "shutdown"
-
-
-COMMANDS: dict[str, type[BaseModel]] = {m.cmd: m for m in (Load, Start, Stop, Estop, Reset, Set, Status, Heartbeat,
-                                                            Shutdown)}
 
 
 class CommandError(ValueError):
@@ -145,7 +78,7 @@ def _describe(cmd: str, err: ValidationError) -> str:
     return f"{cmd}: " + "; ".join(f"{f}: {' or '.join(m)}" for f, m in by_field.items())
 
 
-def parse_command(raw: bytes) -> tuple[object, BaseModel]:
+def parse_command(raw: bytes) -> tuple[object, Command]:
     """(id, validated command) or CommandError(id, message) naming the problem."""
     try:
         req = json.loads(raw)
@@ -199,7 +132,7 @@ class CommandServer:
         # the watchdog's grace period starts when the server does, not at the epoch
         self.last_message_monotonic = time.monotonic()
 
-    def poll(self, handler: Callable[[BaseModel], dict | None], max_requests: int | None = None) -> int:
+    def poll(self, handler: Callable[[Command], BaseModel | dict | None], max_requests: int | None = None) -> int:
         """Handle the waiting requests without blocking (at most max_requests: inside the tick loop a flood of
         requests must not stretch one tick; the rest wait for the next); returns how many. With nothing
         waiting it costs one getsockopt (about 1 us): cheaper than a NOBLOCK recv, whose zmq.Again exception
@@ -223,7 +156,7 @@ class CommandServer:
         self._sock.close(linger=0)
 
 
-def _handle(raw: bytes, handler: Callable[[BaseModel], dict | None]) -> tuple[bytes, Exception | None]:
+def _handle(raw: bytes, handler: Callable[[Command], BaseModel | dict | None]) -> tuple[bytes, Exception | None]:
     """The reply to one request, and the handler's exception when it was a bug rather than a refusal."""
     try:
         rid, command = parse_command(raw)
@@ -231,6 +164,8 @@ def _handle(raw: bytes, handler: Callable[[BaseModel], dict | None]) -> tuple[by
         return _dumps({"id": e.id, "ok": False, "error": e.message}), None
     try:
         result = handler(command) or {}
+        if isinstance(result, BaseModel):  # the command's reply model (contract.py)
+            result = result.model_dump(exclude_unset=True)
     except (ValueError, RuntimeError) as e:  # the handler's way of refusing ("no scenario loaded")
         return _dumps({"id": rid, "ok": False, "error": str(e) or type(e).__name__}), None
     except Exception as e:
@@ -398,11 +333,20 @@ class WorkerClient:
         self._cmd = _connected(ctx, zmq.DEALER, command_address, keys)  # None: a trace-only client
         self._trace = _connected(ctx, zmq.PULL, trace_address, keys)
 
+    def send(self, command: Command) -> dict:
+        """Send one typed command (contract.py) and return its raw reply (contract.parse_reply types it)."""
+        return self._request(command.wire())
+
     def call(self, cmd: str, **args) -> dict:
-        """Send one command and return its reply (ok false is returned, not raised); TimeoutError without one,
-        MessageTooLarge (nothing sent) for a command over the worker's MAX_MESSAGE_BYTES."""
+        """Send one command by name, unchecked here (the worker validates it: tests send bad ones), and return its
+        reply (ok false is returned, not raised); TimeoutError without one, MessageTooLarge (nothing sent) for a
+        command over the worker's MAX_MESSAGE_BYTES."""
+        return self._request({**args, "cmd": cmd})
+
+    def _request(self, request: dict) -> dict:
         rid = next(self._ids)
-        raw = _dumps({**args, "cmd": cmd, "id": rid})
+        raw = _dumps({**request, "id": rid})
+        cmd = request["cmd"]
         if len(raw) > MAX_MESSAGE_BYTES:
             raise MessageTooLarge(f"'{cmd}' is {len(raw) / 1e6:.1f} MB, over the worker's limit of "
                                   f"{MAX_MESSAGE_BYTES / 1e6:.1f} MB")

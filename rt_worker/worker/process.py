@@ -25,6 +25,7 @@ from pathlib import Path
 
 from rt_worker import cycles, paramset, safety
 from rt_worker import scenario as scenario_mod
+from rt_worker.worker import contract as c
 from rt_worker.worker import ipc, link_keys
 from rt_worker.worker.can_bus import BusConfig
 from rt_worker.worker.runner import StateMachine, WorkerRun
@@ -81,7 +82,7 @@ class Server:
     def _event(self, **ev) -> None:
         run = self.run
         self.trace.publish_event({"type": "operator", **ev, "wall_time": time.time(),
-                                  "sim_time_s": run.s.tick * 250e-6 if run is not None else None})
+                                  "sim_time_s": run.command_tick * c.TICK_PERIOD_S if run is not None else None})
 
     def _unload(self, why: str) -> None:
         """A loaded run that never started goes away (the bench never moved)."""
@@ -91,19 +92,19 @@ class Server:
         if self.sm.state == "ready":
             self.sm.to("idle", why)
 
-    def handle(self, cmd) -> dict:
+    def handle(self, cmd: c.Command) -> c.Reply:
         name = cmd.cmd
         run = self.run
         running = self.sm.state in ("running", "stopping")
         if name == "heartbeat":
-            return {}
+            return c.Reply()
         if name == "status":
-            out = {"state": self.sm.state, "estop_latched": self.estop_latched}
+            out = c.StatusReply(state=self.sm.state, estop_latched=self.estop_latched)
             if run is not None:
-                out.update(sim_time_s=run.s.tick * 250e-6, tick=run.s.tick, timing=run.lateness.summary(),
-                           ipc=self.trace.stats)
+                out = out.model_copy(update=dict(sim_time_s=run.tick_now * c.TICK_PERIOD_S, tick=run.tick_now,
+                                                 timing=run.lateness.summary(), ipc=self.trace.stats))
             if self.last_summary is not None and not running:
-                out["summary"] = self.last_summary
+                out = out.model_copy(update={"summary": self.last_summary})
             return out
         if name == "estop":
             return self._estop(cmd, running)
@@ -111,7 +112,7 @@ class Server:
             was, self.estop_latched = self.estop_latched, None
             if was is not None:
                 self._event(action="reset", user=cmd.user)
-            return {"state": self.sm.state, "was_latched": was is not None}
+            return c.ResetReply(state=self.sm.state, was_latched=was is not None)
         if name in ("load", "start") and self.estop_latched is not None:
             raise RuntimeError(f"{name}: e-stop latched ({self.estop_latched['reason']}): reset it first")
         if name == "load":
@@ -132,52 +133,51 @@ class Server:
                 self.run.close()
             self.run = new
             self.last_summary = None
-            return {"state": self.sm.state, "scenario": sc.name, "trace_seq": self.trace.next_seq}
+            return c.LoadReply(state=self.sm.state, scenario=sc.name, trace_seq=self.trace.next_seq)
         if name == "start":
             if self.sm.state != "ready" or run is None:
                 raise RuntimeError(f"start: state is {self.sm.state}, load a scenario first")
             self.start_requested = True
-            return {"state": "running"}
+            return c.StateReply(state="running")
         if name == "stop":
             if self.start_requested or self.sm.state == "ready":  # loaded, or started in this same batch
                 self.start_requested = False
                 self._event(action="stop", reason=cmd.reason, user=cmd.user)
                 self._unload(f"stopped before the start ({cmd.reason})")
-                return {"state": self.sm.state, "cancelled": "start"}
+                return c.StopReply(state=self.sm.state, cancelled="start")
             if not running:
                 raise RuntimeError(f"stop: no run in progress (state {self.sm.state})")
             run.request_stop(safety.R_STOP)
             self._event(action="stop", reason=cmd.reason, user=cmd.user)
-            return {"state": self.sm.state}
+            return c.StopReply(state=self.sm.state)
         if name == "set":
             if run is None:
                 raise RuntimeError("set: no run loaded")
             run.set_value(cmd.name, cmd.value)
             self._event(action="set", name=cmd.name, value=cmd.value, user=cmd.user)
-            return {"name": cmd.name, "value": cmd.value}
+            return c.SetReply(name=cmd.name, value=cmd.value)
         if name == "shutdown":
             if running:
                 run.request_stop(safety.R_STOP)
             self.quit = True
-            return {}
+            return c.Reply()
         raise RuntimeError(f"{name}: not handled")
 
-    def _estop(self, cmd, running: bool) -> dict:
+    def _estop(self, cmd: c.Estop, running: bool) -> c.EstopReply:
         """Whatever the state: latch, then stop what moves and unload what is loaded."""
         self.estop_latched = {"reason": cmd.reason, "user": cmd.user, "wall_time": time.time()}
-        out = {"latched": True}
         if running:
             self.run.request_stop(safety.R_ESTOP)
-            out["effect"] = "fast stop"
+            effect = "fast stop"
         elif self.start_requested or self.sm.state == "ready":
             self.start_requested = False
-            out["effect"] = "unloaded before the start"
+            effect = "unloaded before the start"
         else:
-            out["effect"] = "nothing was moving"
-        self._event(action="estop", reason=cmd.reason, user=cmd.user, effect=out["effect"])
-        if out["effect"] == "unloaded before the start":
+            effect = "nothing was moving"
+        self._event(action="estop", reason=cmd.reason, user=cmd.user, effect=effect)
+        if effect == "unloaded before the start":
             self._unload(f"e-stop before the start ({cmd.reason})")
-        return {**out, "state": self.sm.state}
+        return c.EstopReply(latched=True, effect=effect, state=self.sm.state)
 
     def stop_and_quit(self, why: str) -> None:
         """The backend is gone (SIGTERM, the parent-death signal, or a new parent): stop safely, then exit."""

@@ -7,15 +7,22 @@ says why: finished (end of scenario, operator stop), aborted (e-stop, alarm or s
 faulted (the bench link failed, or an error in the loop).
 
 Clocks:
-- `realtime`: the loop per tick, in Python around the numba halves (worker/ticks.py): pace -> commands ->
-  watchdog -> model half -> ECU CAN frames -> bench (in-process plant, or UDP) -> TCU CAN frames -> finish
-  half -> trace ring, block publish, events.
+- `realtime` with the in-process plant (an adapter with in_process_plant): the compiled loop (worker/paced.py)
+  on a pinned core, GIL released: pace -> commands -> watchdog -> sim.run_ticks's tick (the in-loop CAN link
+  model) -> trace and CAN rings. This thread serves the rings meanwhile (worker/service.py): the backend's
+  commands in, blocks, CAN frames (replayed through python-can from the ring), trips, timing and state events out.
+- `realtime` with any other bench: the loop per tick, in Python around the numba halves (worker/ticks.py): pace
+  -> commands -> watchdog -> model half -> ECU CAN frames -> bench exchange (the adapter: bench/interface.py) ->
+  finish half -> ECU CAN frames back -> trace ring, block publish, events.
 - `stepped`: the same loop without pacing (the real-time path at full speed: python-can, a command poll
   every tick).
-- `batch`: as fast as possible. With the in-process bench, a block of ticks at a time in `sim.run_ticks`,
-  the very step `til sim` runs (the CAN link is its cantools-exact model, which the python-can nodes are
-  tested bit-identical to, so no frames go on a bus); commands and the watchdog are seen between blocks
-  (25 ms of simulated time). With the UDP bench, `batch` is `stepped` (the bench answers tick by tick).
+- `batch`: as fast as possible. With the in-process plant (an adapter with in_process_plant), a block of
+  ticks at a time in `sim.run_ticks`, the very step `til sim` runs (the CAN link is its cantools-exact model,
+  which the python-can nodes are tested bit-identical to, so no frames go on a bus); commands and the watchdog
+  are seen between blocks (25 ms of simulated time). With any other bench `batch` is `stepped` (the bench
+  answers tick by tick).
+
+The bench is an adapter chosen by name (worker/bench_adapters.py); the loop only calls its interface.
 """
 
 from __future__ import annotations
@@ -28,28 +35,20 @@ import numpy as np
 
 from rt_worker import safety, sim
 from rt_worker.signals import N_CHANNELS
-from rt_worker.worker import ticks
+from rt_worker.worker import bench_adapters, contract, paced, service, ticks
 from rt_worker.worker.can_bus import BusConfig, CanNode
 from rt_worker.worker.clock import PERIOD_NS, Lateness, RealtimeSetup, busy_wait_until
+from rt_worker.worker.contract import BLOCK_TICKS, TIMING_EVENT_TICKS
+from rt_worker.worker.contract import TRANSITIONS as ALLOWED
 
-STATES = ("idle", "ready", "running", "stopping", "finished", "aborted", "faulted")
-ALLOWED = {
-    "idle": {"ready", "faulted"},
-    "ready": {"running", "idle", "ready", "faulted"},
-    "running": {"stopping", "faulted"},
-    "stopping": {"finished", "aborted", "faulted"},
-    "finished": {"ready", "idle"},
-    "aborted": {"ready", "idle"},
-    "faulted": {"ready", "idle"},
-}
 END_STATE = {safety.R_END: "finished", safety.R_STOP: "finished", safety.R_ESTOP: "aborted",
              safety.R_ALARM: "aborted", safety.R_SHUTDOWN: "aborted", safety.R_WATCHDOG: "aborted",
              safety.R_FAULT: "faulted", safety.R_NONFINITE: "aborted"}
-BLOCK_TICKS = 100          # trace rows per published block (25 ms at 4 kHz)
-TIMING_EVENT_TICKS = 4000  # the lateness histogram's figures go out live once a second
 TEARDOWN_LIMIT_S = 30.0    # a safe stop not at rest this long after its bound could have got there is a fault
 BATCH_SEND_WAIT_S = 5.0    # batch clock: how long a block waits for the receiver before it is dropped
-SET_RANGES = {"grade_pct": (-40.0, 40.0), "mu_left": (0.01, 1.5), "mu_right": (0.01, 1.5)}  # as the schedules
+RING_BLOCKS = 160          # the compiled loop's trace and CAN rings: 4 s the service thread may fall behind
+SERVICE_PERIOD_S = 0.001   # how often the service thread looks at the rings
+COMMAND_ACK_S = 0.01       # how long a command into the compiled loop waits for the loop to apply it
 
 
 class StateMachine:
@@ -78,39 +77,44 @@ class WorkerRun:
                  watchdog_s: float | None = None, udp_timeout_s: float | None = None, max_lost: int = 8):
         if clock not in ("realtime", "stepped", "batch"):
             raise ValueError(f"clock must be realtime, stepped or batch, got {clock!r}")
-        if bench not in ("inprocess", "udp"):
-            raise ValueError(f"bench must be inprocess or udp, got {bench!r}")
+        self.bench = bench_adapters.create(bench, bench_adapters.BenchSettings(clock, bench_address, udp_timeout_s,
+                                                                               max_lost))
         self.clock, self.bench_kind = clock, bench
-        self.blockwise = clock == "batch" and bench == "inprocess"
+        self.blockwise = clock == "batch" and self.bench.in_process_plant
+        self._paced = clock == "realtime" and self.bench.in_process_plant   # the compiled loop (worker/paced.py)
         self.sm = machine or StateMachine()
         self._ev0 = len(self.sm.events)
         self.publisher = publisher
         self.watchdog_s = watchdog_s
+        self.ecu = None
+        try:
+            self._load(sc, duration_s, can)
+        except BaseException:
+            self.close()
+            raise
+        self.sm.to("ready", f"scenario '{sc.name}' loaded, {clock} clock, {bench} bench")
+
+    def _load(self, sc, duration_s: float | None, can: BusConfig | None) -> None:
         self.s = sim.Simulation(sc, duration_s=duration_s)
+        remote_tcu = self.bench.remote_tcu
         if can is None:
-            can = BusConfig("virtual", f"til-{id(self)}") if bench == "inprocess" else BusConfig("udp_multicast")
-        if bench == "udp" and can.interface == "virtual":
-            raise ValueError("the UDP bench's TCU is in another process: a `virtual` CAN bus cannot reach it "
-                             "(use udp_multicast, or a real bus)")
+            can = BusConfig("udp_multicast") if remote_tcu else BusConfig("virtual", f"til-{id(self)}")
+        if remote_tcu and can.interface == "virtual":
+            raise ValueError(f"the {self.bench_kind} bench's TCU is in another process: a `virtual` CAN bus cannot "
+                             f"reach it (use udp_multicast, or a real bus)")
         self.can_config = can
         # room for the teardown's rows after the scenario (the published blocks carry them in any case)
         extra = int((TEARDOWN_LIMIT_S + safety.longest_ramp_s(self.s.safety)) / (self.s.decim * sim.DT)) + 1
         self.s.trace = np.zeros((self.s.trace.shape[0] + extra, N_CHANNELS))
         self.ecu = CanNode("ECU", self.can_config)
-        self.tcu = None
-        self.udp = None
         self.bench_report: dict = {}
         self.ring = np.zeros((BLOCK_TICKS, N_CHANNELS))
-        self._warm()  # before the bench link starts: its server drops a run whose ticks do not come
-        if bench == "inprocess":
-            self.tcu = CanNode("TCU", self.can_config)
-        else:
-            from rt_worker.worker.udp_bench import DEFAULT_ADDRESS, UdpBench
-
-            timeout = udp_timeout_s if udp_timeout_s is not None else (200e-6 if clock == "realtime" else 1.0)
-            self.udp = UdpBench(bench_address or DEFAULT_ADDRESS, timeout, max_lost)
-            self.udp.init(sc, duration_s, self.can_config)
         self.lateness = Lateness()
+        self._ctl = self._cmds = None   # the compiled loop's control slots and command ring while it runs
+        self._ring_lost_ticks = 0
+        self.command_tick = 0           # the tick the last command took effect on
+        self._warm()
+        self.bench.connect(self.s, self.can_config)
         self._reported: set[int] = set()
         self.fault: str | None = None
         self._stop_tick = 0
@@ -118,7 +122,7 @@ class WorkerRun:
         self.wall_s = 0.0
         # the summary as `til sim` gives it, taken at the scenario's end, before the closing safe stop
         self._scenario_summary: dict | None = None
-        self.sm.to("ready", f"scenario '{sc.name}' loaded, {clock} clock, {bench} bench")
+        self._scenario_snapshot = None   # the compiled loop's copy of the state at the scenario's end
 
     def _warm(self) -> None:
         """Compile (or load from the cache) the tick functions on scratch copies, so tick 0 is on time."""
@@ -126,36 +130,68 @@ class WorkerRun:
         ms, ps, b, st = (copy.deepcopy(x) for x in (s.ms, s.ps, s.buf, s.safety_state))
         row = np.zeros_like(s.row)
         ticks.tick_model(s.params.model, ms, s.prog, s.safety, st, 0, b)
-        ticks.tick_bench_and_finish(s.params.bench, ps, ms, s.safety, st, b, 0, row, self.ring, 0)
+        ticks.bench_tick(s.params.bench, ps, b, row)
         ticks.tick_finish(ms, s.safety, st, b, 0, row, self.ring, 0)
         if self.blockwise:
             can_e, can_t = copy.deepcopy(s.can_e), copy.deepcopy(s.can_t)  # the CAN link model holds state too
             sim.run_ticks(s.params.model, ms, s.prog, s.params.bench, ps, s.safety, st, can_e, can_t, b, 0, 1, 1,
                           np.zeros_like(self.ring), 0, row)
+        if self._paced:
+            ctl = paced.make_ctl(1, 1)
+            ctl[paced.C_QUIT] = 1
+            n_can = len(b.ecu_tx) + len(b.tcu_tx)
+            paced.run_paced(s.params.model, ms, s.prog, s.params.bench, ps, s.safety, st, copy.deepcopy(s.can_e),
+                            copy.deepcopy(s.can_t), b, s.decim, np.zeros_like(s.trace[:1]), row,
+                            np.zeros((BLOCK_TICKS, N_CHANNELS)), np.zeros((BLOCK_TICKS, n_can)), ctl,
+                            np.zeros((paced.N_CMDS, 3)), self.lateness.counters(), np.zeros_like(self.lateness.bins),
+                            np.zeros_like(self.lateness.work_bins), np.zeros(2, dtype=np.int64), PERIOD_NS)
         safety.begin(st, safety.R_STOP)  # a numba dispatcher too: its first call would stall a tick
 
     # commands from the backend (any thread-free caller between ticks)
     def request_stop(self, reason_code: int) -> None:
-        safety.begin(self.s.safety_state, reason_code)
+        self.command_tick = self.s.tick   # the tick a command takes effect on (the compiled loop's: _command)
+        if self._cmds is not None:   # the compiled loop runs: through its command ring, applied at its next tick
+            self._command(paced.CMD_STOP, reason_code, 0.0)
+        else:
+            safety.begin(self.s.safety_state, reason_code)
+
+    def _command(self, kind: float, a: float, b: float) -> None:
+        """Into the compiled loop's command ring; returns once its next tick has applied it (command_tick), at most
+        COMMAND_ACK_S later (a loop that has ended applies nothing more)."""
+        ctl, cmds = self._ctl, self._cmds
+        n = int(ctl[paced.C_CMD_WRITE])
+        if n - int(ctl[paced.C_CMD_READ]) >= len(cmds):
+            raise RuntimeError("command ring full: the real-time loop is not taking commands")
+        cmds[n % len(cmds)] = (kind, a, b)
+        ctl[paced.C_CMD_WRITE] = n + 1   # after the row: the loop reads the row only once it sees the count
+        deadline = time.monotonic() + COMMAND_ACK_S
+        while ctl[paced.C_CMD_READ] <= n and time.monotonic() < deadline:
+            time.sleep(20e-6)
+        self.command_tick = int(ctl[paced.C_CMD_TICK] if ctl[paced.C_CMD_READ] > n else ctl[paced.C_TICK])
+
+    @property
+    def tick_now(self) -> int:
+        """Ticks done so far (live while the compiled loop runs)."""
+        return int(self._ctl[paced.C_TICK]) if self._ctl is not None else self.s.tick
 
     def set_value(self, name: str, value: float) -> None:
         from rt_worker.model import side
 
         slots = {"grade_pct": side.M_GRADE_SET, "mu_left": side.M_MU_L_SET, "mu_right": side.M_MU_R_SET}
-        if name not in slots:
-            raise ValueError(f"set: unknown schedule value '{name}' (known: {', '.join(slots)})")
-        lo, hi = SET_RANGES[name]
-        if not lo <= value <= hi:
-            raise ValueError(f"set: {name} = {value} is outside {lo}..{hi}")
+        contract.check_set(name, value)
         if self.sm.state not in ("ready", "running", "stopping"):
             raise RuntimeError(f"set: the run is {self.sm.state}")
-        self.s.ms.misc[slots[name]] = value
+        self.command_tick = self.s.tick
+        if self._cmds is not None:
+            self._command(paced.CMD_SET, slots[name], value)
+        else:
+            self.s.ms.misc[slots[name]] = value
 
     def _emit(self, ev: dict) -> None:
         if self.publisher is not None:
             self.publisher.publish_event(ev)
 
-    def _report_trips(self) -> None:
+    def _report_trips(self, clear: bool = True) -> None:
         """The trips since the last call, each with the tick and value the limit check kept (a batch block
         of many ticks reports what ticking one at a time does), in the order they happened."""
         st = self.s.safety_state
@@ -166,14 +202,14 @@ class WorkerRun:
             self._reported.add(k)
             self._emit({"type": "alarm", "level": lim.level, "channel": lim.channel, "low": lim.low,
                         "high": lim.high, "sim_time_s": (tick + 1) * sim.DT, "value": float(st.trip_value[k])})
-        st.s[safety.S_NEW_TRIPS] = 0.0
+        if clear:   # (not while the compiled loop runs: it counts up there; `tripped` says what is new)
+            st.s[safety.S_NEW_TRIPS] = 0.0
 
     def _link_lost_at_rest(self) -> bool:
         """With the bench link lost no measurement comes back, so rest cannot be measured: the run ends once
         the stop's own setpoints are at rest (the drives' communication-loss reaction has taken over)."""
         s = self.s
-        return self.udp is not None and self.udp.link_failed and safety.setpoints_at_rest(s.safety, s.safety_state,
-                                                                                           s.buf.setp)
+        return self.bench.link_failed and safety.setpoints_at_rest(s.safety, s.safety_state, s.buf.setp)
 
     def _rest_text(self) -> str:
         """What the end state may say about rest: only the measurements can say "at rest"."""
@@ -193,11 +229,29 @@ class WorkerRun:
         time of the backend's last message, for the watchdog."""
         if self.sm.state != "ready":
             raise RuntimeError(f"run: state is {self.sm.state}, not ready")
-        self.sm.to("running", "start")
-        rt = RealtimeSetup() if self.clock == "realtime" else None
         t0 = self._t0 = time.perf_counter()
         try:
-            if rt:
+            self.bench.warm_up()  # before the first paced tick: a cold bench is no fault
+        except Exception as e:  # noqa: BLE001 - the bench never moved: the run ends before it starts
+            self.fault = f"bench warm-up: {e}"
+            self.sm.to("faulted", self.fault, 0.0)
+        else:
+            self._run_loop(poll, heartbeat)
+        self.wall_s = time.perf_counter() - t0
+        self.bench_report = self.bench.end()
+        try:
+            return self.summary()
+        except Exception as e:  # noqa: BLE001 - a summary that cannot be made must not take the worker down
+            return {"scenario": self.s.scenario.name, "state": self.sm.state, "summary_error": str(e),
+                    "events": self.sm.events[self._ev0:]}
+
+    def _run_loop(self, poll, heartbeat) -> None:
+        self.sm.to("running", "start")
+        rt = RealtimeSetup() if self.clock == "realtime" and not self._paced else None
+        try:
+            if self._paced:
+                service.run(self, poll, heartbeat)
+            elif rt:
                 with rt:
                     self.setup_notes = rt.notes
                     self._loop(poll, heartbeat)
@@ -214,14 +268,6 @@ class WorkerRun:
             if self.sm.state == "stopping":
                 self.sm.to("aborted" if interrupted else "faulted", f"{self.fault}; torque cut, {self._rest_text()}",
                            self.s.tick * sim.DT)
-        self.wall_s = time.perf_counter() - t0
-        if self.udp is not None:
-            self.bench_report = self.udp.end()
-        try:
-            return self.summary()
-        except Exception as e:  # noqa: BLE001 - a summary that cannot be made must not take the worker down
-            return {"scenario": self.s.scenario.name, "state": self.sm.state, "summary_error": str(e),
-                    "events": self.sm.events[self._ev0:]}
 
     def _emergency_teardown(self) -> None:
         """After an error in the loop: a fast stop, ticked with the bare minimum (model half and bench, no
@@ -234,14 +280,9 @@ class WorkerRun:
             for _ in range(self._teardown_ticks()):
                 tick = s.tick
                 ticks.tick_model(s.params.model, s.ms, s.prog, s.safety, st, tick, s.buf)
-                k = tick % BLOCK_TICKS
-                if self.udp is None:
-                    ticks.tick_bench_and_finish(s.params.bench, s.ps, s.ms, s.safety, st, s.buf, tick, s.row,
-                                                self.ring, k)
-                else:
-                    if not self.udp.link_failed:
-                        self.udp.exchange(tick, s.buf.setp, s.buf.meas, s.row)
-                    ticks.tick_finish(s.ms, s.safety, st, s.buf, tick, s.row, self.ring, k)
+                if not self.bench.link_failed:
+                    self.bench.exchange(tick, s.buf, s.row)
+                ticks.tick_finish(s.ms, s.safety, st, s.buf, tick, s.row, self.ring, tick % BLOCK_TICKS)
                 s.tick = tick + 1
                 if st.s[safety.S_DONE] or self._link_lost_at_rest():
                     return
@@ -250,9 +291,9 @@ class WorkerRun:
 
     def _loop(self, poll, heartbeat) -> None:
         s = self.s
-        mp, bp, prog, sp, st = s.params.model, s.params.bench, s.prog, s.safety, s.safety_state
-        ms, ps, b, row, ring = s.ms, s.ps, s.buf, s.row, self.ring
-        ecu, tcu, udp, pub, lat = self.ecu, self.tcu, self.udp, self.publisher, self.lateness
+        mp, prog, sp, st = s.params.model, s.prog, s.safety, s.safety_state
+        ms, b, row, ring = s.ms, s.buf, s.row, self.ring
+        ecu, bench, pub, lat = self.ecu, self.bench, self.publisher, self.lateness
         realtime = self.clock == "realtime"
         n_end = s.n_ticks
         limit_ticks = n_end + int(TEARDOWN_LIMIT_S / sim.DT)
@@ -272,21 +313,18 @@ class WorkerRun:
             ticks.tick_model(mp, ms, prog, sp, st, tick, b)
             ecu.send_due(tick, b.ecu_tx)
             k = tick % BLOCK_TICKS
-            if udp is None:
-                tcu.receive_into(b.tcu_rx)
-                ticks.tick_bench_and_finish(bp, ps, ms, sp, st, b, tick, row, ring, k)
-                tcu.send_due(tick, b.tcu_tx)
-            else:
-                # a dead link is not waited on: the drives' own communication-loss reaction takes over
-                # (til bench-server drops the run), the model side finishes its safe-stop ramps
-                if not udp.link_failed:
-                    udp.exchange(tick, b.setp, b.meas, row)
-                ticks.tick_finish(ms, sp, st, b, tick, row, ring, k)
-                if udp.link_failed and self.fault is None:
-                    self.fault = f"bench link: {udp.stats['consecutive_lost']} replies lost in a row"
-                    if ss[safety.S_ACTIVE] == 0.0:
-                        safety.begin(st, safety.R_FAULT)
-                    ss[safety.S_REASON] = safety.R_FAULT  # overrides a stop already running, keeps its ramps
+            # a dead link is not waited on: the drives' own communication-loss reaction takes over
+            # (til bench-server drops the run), the model side finishes its safe-stop ramps
+            failed = bench.link_failed
+            if not failed:
+                bench.exchange(tick, b, row)
+                failed = bench.link_failed
+            ticks.tick_finish(ms, sp, st, b, tick, row, ring, k)
+            if failed and self.fault is None:
+                self.fault = f"bench link: {bench.failure}"
+                if ss[safety.S_ACTIVE] == 0.0:
+                    safety.begin(st, safety.R_FAULT)
+                ss[safety.S_REASON] = safety.R_FAULT  # overrides a stop already running, keeps its ramps
             ecu.receive_into(b.ecu_rx)
             if tick % decim == 0 and s.rows < s.trace.shape[0]:
                 s.trace[s.rows] = row
@@ -304,7 +342,7 @@ class WorkerRun:
             tick += 1
             s.tick = tick
             limit_ticks = self._after_step(tick, limit_ticks)
-            if ss[safety.S_DONE] != 0.0 or (udp is not None and self._link_lost_at_rest()):
+            if ss[safety.S_DONE] != 0.0 or (failed and self._link_lost_at_rest()):
                 break
         if pub is not None and (tick % BLOCK_TICKS):
             pub.publish_block(ring[: tick % BLOCK_TICKS], wait_s)
@@ -375,26 +413,19 @@ class WorkerRun:
         s = self.s
         out = dict(self._scenario_summary) if self._scenario_summary else s.summary(self.wall_s)
         out["teardown"] = {"end_sim_time_s": s.tick * sim.DT, "steps": s.tick, "safety": s.safety_report()}
-        if self.udp is not None:
-            out.update({k: self.bench_report.get(k) for k in ("energy_balance_error", "energy_j", "final_gear")})
         out["state"] = self.sm.state
         out["clock"] = self.clock
         out["bench"] = self.bench_kind
         out["events"] = self.sm.events[self._ev0:]
         out["timing"] = self.lateness.summary() if self.clock == "realtime" else {"ticks": s.tick}
         out["realtime_setup"] = self.setup_notes
-        can = {"ecu": self.ecu.stats, "tcu": self.tcu.stats if self.tcu else self.bench_report.get("can"),
-               "bus": str(self.can_config)}
-        out["can"] = can
-        if self.udp is not None:
-            out["bench_link"] = dict(self.udp.stats)
+        out["can"] = {"ecu": self.ecu.stats, "tcu": self.bench.tcu_stats, "bus": str(self.can_config)}
+        out.update(self.bench.summary())
         if self.publisher is not None:
             out["ipc"] = self.publisher.stats
         return out
 
     def close(self) -> None:
-        for node in (self.ecu, self.tcu):
-            if node is not None:
-                node.close()
-        if self.udp is not None:
-            self.udp.close()
+        if self.ecu is not None:
+            self.ecu.close()
+        self.bench.close()

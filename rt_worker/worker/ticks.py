@@ -15,20 +15,20 @@ from rt_worker import sim
 from rt_worker.bench import plant
 
 
-@njit(cache=True)
+@njit(**sim.NO_NRT)
 def tick_model(mp, ms, prog, sp, st, tick, b):
     sim.model_half(mp, ms, prog, sp, st, tick, b)
 
 
-@njit(cache=True)
+@njit(**sim.NO_NRT)
 def bench_tick(bp, ps, b, row):
-    """The simulated bench's tick: plant step and its trace channels. Compiled once and called (not
-    inlined) by the two entry points below, so the plant is compiled once for the worker."""
+    """The simulated bench's tick: plant step and its trace channels. The in-process bench adapter calls it
+    (worker/inprocess_bench.py), bench_server_step below calls it (not inlined), so the plant compiles once."""
     plant.step(bp, ps, b.setp, b.tcu_rx, b.meas, b.tcu_tx, sim.DT)
     sim.record_bench(row, ps)
 
 
-@njit(cache=True)
+@njit(**sim.NO_NRT)
 def tick_finish(ms, sp, st, b, tick, row, ring, ring_row):
     """The rest of the tick once the bench has answered: b.meas and the BENCH_CHANNELS of row are filled."""
     sim.finish_half(ms, sp, st, b, tick, row)
@@ -36,14 +36,7 @@ def tick_finish(ms, sp, st, b, tick, row, ring, ring_row):
         ring[ring_row, c] = row[c]
 
 
-@njit(cache=True)
-def tick_bench_and_finish(bp, ps, ms, sp, st, b, tick, row, ring, ring_row):
-    """In-process bench: its tick, then the rest of the tick (one call from Python instead of two)."""
-    bench_tick(bp, ps, b, row)
-    tick_finish(ms, sp, st, b, tick, row, ring, ring_row)
-
-
-@njit(cache=True)
+@njit(**sim.NO_NRT)
 def bench_server_step(bp, ps, b, row, out, n_meas):
     """The bench process's tick: out = measurements then the BENCH_CHANNELS of the row."""
     bench_tick(bp, ps, b, row)

@@ -1,14 +1,21 @@
-"""The bench over UDP: a separate process runs the SimulatedBench plant, standing in for the drives'
-real-time Ethernet link (`til bench-server`). One datagram each way per tick, sequence-numbered, and every
-datagram authenticated with the key both sides share (worker/bench_auth.py: who may talk, and why so).
+"""The bench over UDP (bench adapter `udp`): a separate process runs the SimulatedBench plant, standing in for
+the drives' real-time Ethernet link (`til bench-server`). One datagram each way per tick, sequence-numbered, and
+every datagram authenticated with the key both sides share (worker/bench_auth.py: who may talk, and why so).
+The wire protocol, byte by byte, with its timing and fault rules, is docs/bench-protocol.md (a test checks it
+against the constants here); in short:
 
     worker -> bench   b"TILs" | session u64 | seq u32 | tick i64 | setpoints f64[N_SETPOINTS]        | tag
+    warm-up           b"TILw" | the same layout; the bench answers without stepping its plant
     bench -> worker   b"TILm" | session u64 | seq u32 | tick i64 | measurements, BENCH_CHANNELS f64 | tag
     control           b"TILc" | JSON | tag:
                       {"op": "hello", "nonce": n}             -> {"op": "challenge", "nonce": n, "session": s}
                       {"op": "init", "session": s, "scenario": {...}, "duration_s": d}
                                                               -> {"op": "ready", ...} | {"op": "error", ...}
                       {"op": "end", "session": s}             -> {"op": "ended", ...}
+
+A cold bench is no fault: the worker resends its hello (a fresh nonce each time) until the bench answers, and
+before the first tick it needs WARMUP_EXCHANGES warm-up exchanges in a row answered within the tick's reply
+timeout.
 
 Nothing from the network names a file or a bus: the init's scenario names library cycles and parameter
 sets, or carries a cycle's samples inline; the TCU's CAN bus is the server's own `--can`. One peer: during
@@ -41,6 +48,7 @@ from rt_worker import cycles, paramset, sim
 from rt_worker import scenario as scenario_mod
 from rt_worker.bench import interface as bi
 from rt_worker.bench import tcu
+from rt_worker.bench.interface import Bench
 from rt_worker.worker.bench_auth import TAG_BYTES, Mac, ensure_key, load_key, nonce
 from rt_worker.worker.can_bus import BusConfig, CanNode
 from rt_worker.worker.ticks import bench_server_step
@@ -57,11 +65,20 @@ class BenchAddress(NamedTuple):
 
 DEFAULT_ADDRESS = BenchAddress("127.0.0.1", 47600)
 HEADER = struct.Struct("<4sQIq")
-SETP_MAGIC, MEAS_MAGIC = b"TILs", b"TILm"
+SETP_MAGIC, MEAS_MAGIC, WARMUP_MAGIC = b"TILs", b"TILm", b"TILw"
 N_REPLY = bi.N_MEASUREMENTS + len(sim.BENCH_CHANNELS)
 TICK_SIZE = HEADER.size + 8 * bi.N_SETPOINTS + TAG_BYTES
 REPLY_SIZE = HEADER.size + 8 * N_REPLY + TAG_BYTES
 LINK_TIMEOUT_S = 0.2  # default; a loaded test host may stall a process longer (--link-timeout)
+REPLY_TIMEOUT_REALTIME_S = 200e-6  # a tick's reply deadline on the realtime clock (the tick is 250 us)
+REPLY_TIMEOUT_S = 1.0  # ... on the stepped and batch clocks, which wait for the bench
+MAX_CONSECUTIVE_LOST = 8  # replies lost in a row that fault the run (--max-lost)
+HELLO_TIMEOUT_S = 10.0  # the handshake waits this long for a bench that is not up yet
+HELLO_RESEND_S = 0.1  # ... resending its hello this often
+INIT_TIMEOUT_S = 300.0  # generous: on a cold numba cache the server compiles its step before it answers
+END_TIMEOUT_S = 2.0
+WARMUP_EXCHANGES = 16  # warm-up replies in a row, each within the reply timeout, before the first tick
+WARMUP_TIMEOUT_S = 10.0  # a bench that cannot do that in this long faults the run before it starts
 DROP_LOG_S = 1.0  # the dropped-datagram counters go to the log at most this often (a flood is not a log flood)
 
 
@@ -79,10 +96,19 @@ def _wire_scenario(sc) -> dict:
     return data
 
 
-class UdpBench:
+def from_settings(settings) -> UdpBench:
+    """The `udp` adapter's factory (worker/bench_adapters.py)."""
+    timeout = settings.reply_timeout_s
+    if timeout is None:
+        timeout = REPLY_TIMEOUT_REALTIME_S if settings.clock == "realtime" else REPLY_TIMEOUT_S
+    return UdpBench(settings.address or DEFAULT_ADDRESS, timeout, settings.max_lost)
+
+
+class UdpBench(Bench):
     """The worker's side of the link. address: a BenchAddress, or (host, port) with the default key file."""
 
-    def __init__(self, address=DEFAULT_ADDRESS, reply_timeout_s: float = 200e-6, max_consecutive_lost: int = 8):
+    def __init__(self, address=DEFAULT_ADDRESS, reply_timeout_s: float = REPLY_TIMEOUT_REALTIME_S,
+                 max_consecutive_lost: int = MAX_CONSECUTIVE_LOST):
         address = BenchAddress(*address)
         self.mac = Mac(load_key(address.key_file))
         self.address = (address.host, address.port)
@@ -102,6 +128,8 @@ class UdpBench:
         self.seq = 0
         self.stats = {"sent": 0, "received": 0, "lost": 0, "late": 0, "rejected": 0, "consecutive_lost": 0,
                       "max_consecutive_lost": 0, "last_ok_tick": -1}
+        self.warmup = {"sent": 0, "received": 0, "lost": 0, "late": 0, "rejected": 0}
+        self.report: dict = {}
 
     def _control(self, msg: dict, expect, timeout_s: float) -> dict:
         """Send one control message, return the first authentic reply that expect(reply) accepts."""
@@ -125,16 +153,38 @@ class UdpBench:
         finally:
             self.sock.setblocking(False)
 
+    def _hello(self) -> int:
+        """The handshake: hello until a challenge echoes the latest nonce (a bench still starting up refuses or
+        drops the first ones). Returns the session id it gives."""
+        deadline = time.monotonic() + HELLO_TIMEOUT_S
+        while True:
+            hello = nonce()
+
+            def is_challenge(r, hello=hello) -> bool:
+                return r.get("op") == "challenge" and r.get("nonce") == hello and isinstance(r.get("session"), int)
+
+            try:
+                return self._control({"op": "hello", "nonce": hello}, is_challenge,
+                                     min(HELLO_RESEND_S, max(deadline - time.monotonic(), 1e-3)))["session"]
+            except RuntimeError:
+                if time.monotonic() >= deadline:
+                    raise
+                time.sleep(max(0.0, min(HELLO_RESEND_S, deadline - time.monotonic())) / 2)
+
+    def connect(self, s, can: BusConfig) -> None:
+        self.init(s.scenario, s.duration_s, can)
+
     def init(self, sc, duration_s: float | None, can: BusConfig) -> dict:
-        hello = nonce()
-        session = self._control({"op": "hello", "nonce": hello}, lambda r: r.get("op") == "challenge" and
-                                r.get("nonce") == hello and isinstance(r.get("session"), int), 10.0)["session"]
-        # generous: on a cold numba cache the server compiles its step before it answers
+        session = self._hello()
         reply = self._control({"op": "init", "session": session, "scenario": _wire_scenario(sc),
                                "duration_s": duration_s},
-                              lambda r: r.get("session") == session and r.get("op") in ("ready", "error"), 300.0)
+                              lambda r: r.get("session") == session and r.get("op") in ("ready", "error"),
+                              INIT_TIMEOUT_S)
         if reply["op"] != "ready":
             raise RuntimeError(f"bench server refused the run: {reply.get('error', reply)}")
+        if reply.get("n_reply") != N_REPLY:
+            raise RuntimeError(f"bench server replies with {reply.get('n_reply')} values a tick, this worker takes "
+                               f"{N_REPLY} (docs/bench-protocol.md)")
         if reply.get("can") != _bus(can):  # the server's bus is its own option: frames on two buses never meet
             raise RuntimeError(f"bench server's TCU is on CAN {reply.get('can')}, this worker's ECU on {_bus(can)}: "
                                f"give both the same bus (til bench-server --can, til worker --can)")
@@ -144,19 +194,55 @@ class UdpBench:
     def end(self) -> dict:
         session = self.session
         try:
-            return self._control({"op": "end", "session": session},
-                                 lambda r: r.get("op") == "ended" and r.get("session") == session, 2.0)
+            self.report = self._control({"op": "end", "session": session},
+                                        lambda r: r.get("op") == "ended" and r.get("session") == session,
+                                        END_TIMEOUT_S)
         except RuntimeError as e:
-            return {"op": "error", "error": str(e)}
+            self.report = {"op": "error", "error": str(e)}
+        return self.report
 
-    def exchange(self, tick: int, setp: np.ndarray, meas: np.ndarray, row: np.ndarray) -> bool:
+    def summary(self) -> dict:
+        # the plant is on the bench: these are its figures, not the model side's never-stepped copy
+        return {**{k: self.report.get(k) for k in ("energy_balance_error", "energy_j", "final_gear")},
+                "bench_link": {**self.stats, "warmup": dict(self.warmup)}}
+
+    @property
+    def tcu_stats(self) -> dict | None:
+        return self.report.get("can")
+
+    def warm_up(self) -> None:
+        """WARMUP_EXCHANGES warm-up exchanges in a row answered within the reply timeout, before the first tick
+        (the bench answers them without stepping its plant); up to WARMUP_TIMEOUT_S."""
+        deadline = time.monotonic() + WARMUP_TIMEOUT_S
+        in_row = 0
+        while in_row < WARMUP_EXCHANGES:
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"the bench at {self.address[0]}:{self.address[1]} did not answer "
+                                   f"{WARMUP_EXCHANGES} warm-up exchanges in a row within "
+                                   f"{self.reply_timeout_ns / 1e3:.0f} us each in {WARMUP_TIMEOUT_S:g} s "
+                                   f"({self.warmup})")
+            in_row = in_row + 1 if self._roundtrip(WARMUP_MAGIC, -1, self.warmup) else 0
+
+    def exchange(self, tick: int, b, row: np.ndarray) -> bool:
         """Send this tick's setpoints, wait up to the reply timeout for the matching reply; on success fill
         the measurements and the bench's trace channels. False: lost (the caller holds the last values)."""
-        self.seq = (self.seq + 1) & 0xFFFFFFFF  # a run (<= 10 h plus its stop) is far below 2^32 ticks
-        HEADER.pack_into(self.out, 0, SETP_MAGIC, self.session, self.seq, tick)
-        self.setp_view[:] = setp
-        self.out[TICK_SIZE - TAG_BYTES:] = self.mac.tag(self._out_body)
+        self.setp_view[:] = b.setp
         st = self.stats
+        if self._roundtrip(SETP_MAGIC, tick, st):
+            st["consecutive_lost"] = 0
+            st["last_ok_tick"] = tick
+            b.meas[:] = self.reply[: bi.N_MEASUREMENTS]
+            row[sim.BENCH_CHANNELS] = self.reply[bi.N_MEASUREMENTS:]
+            return True
+        st["consecutive_lost"] += 1
+        st["max_consecutive_lost"] = max(st["max_consecutive_lost"], st["consecutive_lost"])
+        return False
+
+    def _roundtrip(self, magic: bytes, tick: int, st: dict) -> bool:
+        """One datagram of setp_view out, its reply (same seq) into self.reply within the reply timeout."""
+        self.seq = (self.seq + 1) & 0xFFFFFFFF  # a run (<= 10 h plus its stop) is far below 2^32 ticks
+        HEADER.pack_into(self.out, 0, magic, self.session, self.seq, tick)
+        self.out[TICK_SIZE - TAG_BYTES:] = self.mac.tag(self._out_body)
         try:
             self.sock.send(self.out)
             st["sent"] += 1
@@ -185,19 +271,17 @@ class UdpBench:
                 st["late"] += 1
                 continue
             st["received"] += 1
-            st["consecutive_lost"] = 0
-            st["last_ok_tick"] = tick
-            meas[:] = self.reply[: bi.N_MEASUREMENTS]
-            row[sim.BENCH_CHANNELS] = self.reply[bi.N_MEASUREMENTS:]
             return True
         st["lost"] += 1
-        st["consecutive_lost"] += 1
-        st["max_consecutive_lost"] = max(st["max_consecutive_lost"], st["consecutive_lost"])
         return False
 
     @property
     def link_failed(self) -> bool:
         return self.stats["consecutive_lost"] >= self.max_consecutive_lost
+
+    @property
+    def failure(self) -> str | None:
+        return f"{self.stats['consecutive_lost']} replies lost in a row" if self.link_failed else None
 
     def close(self):
         self.sock.close()
@@ -255,6 +339,7 @@ class BenchServer:
         self.run = None
         self.tcu = None
         self.ticks = 0
+        self.warmups = 0
         self.peer = None          # the address whose init set the run up
         self.session = None       # the run's session id (kept after a link-loss drop, so `end` is answered)
         self.last_seq = 0
@@ -286,11 +371,10 @@ class BenchServer:
         sc = network_scenario(msg.get("scenario"))
         s = sim.Simulation(sc, duration_s=d)
         self.tcu = CanNode("TCU", self.can)
-        self.run, self.session, self.peer, self.last_seq, self.ticks = s, session, peer, 0, 0
+        self.run, self.session, self.peer, self.last_seq, self.ticks, self.warmups = s, session, peer, 0, 0, 0
         self.row = np.zeros_like(s.row)
         self._warm(s)
-        self.log(f"bench-server: run '{sc.name}' ready for {peer[0]}:{peer[1]}, TCU on CAN {self.can} "
-                 f"{self.can.options or ''}")
+        self.log(f"bench-server: run '{sc.name}' ready for {peer[0]}:{peer[1]}, TCU on CAN {self.can}")
         return {"op": "ready", "n_reply": N_REPLY, "can": _bus(self.can)}
 
     def _warm(self, s) -> None:
@@ -309,7 +393,7 @@ class BenchServer:
             return {"op": "ended", "error": "no run (dropped after the link was lost)", "dropped": self.dropped}
         s = self.run
         report = {"op": "ended", **s.energy_report(), "final_gear": int(s.ps.tcu[tcu.S_GEAR]), "ticks": self.ticks,
-                  "can": self.tcu.stats, "dropped": self.dropped}
+                  "warmups": self.warmups, "can": self.tcu.stats, "dropped": self.dropped}
         self._drop()
         self.log(f"bench-server: run ended after {self.ticks} ticks; dropped datagrams since start: {self.dropped}")
         return report
@@ -353,7 +437,7 @@ class BenchServer:
             return self._count_drop("stale")
         self.sock.sendto(self.mac.seal(reply), peer)
 
-    def _tick(self, peer) -> None:
+    def _tick(self, peer, warm: bool) -> None:
         if not self.mac.ok(self._tick_body, self._tick_tag):
             return self._count_drop("bad_mac")
         if not self._allowed(peer) or peer != self.peer:
@@ -362,6 +446,9 @@ class BenchServer:
         if self.run is None or session != self.session or seq <= self.last_seq:
             return self._count_drop("stale")  # an old run's tick, a tick replayed, or a tick of no run
         self.last_seq = seq
+        if warm:  # answered like a tick, through the same path, but the plant does not move
+            self.warmups += 1
+            return self._reply(session, seq, tick, peer)
         s = self.run
         b = s.buf
         b.setp[:] = self._setp_in
@@ -371,6 +458,9 @@ class BenchServer:
         self.ticks += 1
         if self.drop_after_ticks is not None and self.ticks > self.drop_after_ticks:
             return
+        self._reply(session, seq, tick, peer)
+
+    def _reply(self, session: int, seq: int, tick: int, peer) -> None:
         HEADER.pack_into(self.out, 0, MEAS_MAGIC, session, seq, tick)
         self.out[REPLY_SIZE - TAG_BYTES:] = self.mac.tag(self._out_body)
         self.sock.sendto(self.out, peer)
@@ -386,8 +476,8 @@ class BenchServer:
                 self.log("bench-server: link lost during a run: drives to their safe state, run dropped")
                 self._drop()
                 continue
-            if n == TICK_SIZE and self.inb[:4] == SETP_MAGIC:
-                self._tick(peer)
+            if n == TICK_SIZE and self.inb[:4] in (SETP_MAGIC, WARMUP_MAGIC):
+                self._tick(peer, warm=self.inb[:4] == WARMUP_MAGIC)
             else:
                 self._control(bytes(self.inb[:n]), peer)
 

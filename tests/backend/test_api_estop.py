@@ -6,6 +6,7 @@ import threading
 from sqlalchemy import select
 
 from backend.db import OperatorAction
+from rt_worker.worker import contract
 
 LONG = {"scenario": "ftp75", "clock": "realtime", "duration_s": 120.0}
 
@@ -56,13 +57,13 @@ def test_stop_before_the_start_cancels_it_without_latching(backend):
 def test_estop_reaches_the_worker_whatever_the_backend_believes(backend):
     link = backend.app.state.manager.link
     # a run the backend's run manager knows nothing of (as a lost message or a bug would leave it)
-    assert link.call("load", scenario="shift-quality", clock="realtime", duration_s=60.0)["ok"]
-    assert link.call("start")["ok"]
+    assert link.call(contract.Load(scenario="shift-quality", clock="realtime", duration_s=60.0)).state == "ready"
+    assert link.call(contract.Start()).state == "running"
     assert backend.client().get("/api/health").json()["active_run"] is None
     press = backend.client().post("/api/estop").json()
     assert press["effective"] is True and press["run"] is None
-    status = link.call("status", timeout_s=5.0)
-    assert status["state"] in ("stopping", "aborted") and status["estop_latched"] is not None
+    status = link.call(contract.Status(), timeout_s=5.0)
+    assert status.state in ("stopping", "aborted") and status.estop_latched is not None
     _reset_when_at_rest(backend, link)
 
 
@@ -70,7 +71,7 @@ def _reset_when_at_rest(backend, link):
     import time
 
     deadline = time.monotonic() + 60
-    while link.call("status")["state"] not in ("aborted", "finished", "idle") and time.monotonic() < deadline:
+    while link.call(contract.Status()).state not in ("aborted", "finished", "idle") and time.monotonic() < deadline:
         time.sleep(0.2)
     _reset(backend)
 

@@ -12,7 +12,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-TIL = [sys.executable, "-m", "rt_worker.cli"]
+TIL = [sys.executable, "-m", "til_cli"]
 ENDED = ("finished", "aborted", "faulted", "failed")
 
 

@@ -19,6 +19,7 @@ from playwright.sync_api import Page, expect, sync_playwright
 
 from backend.services.live import encode_frame
 from rt_worker.params import PARAMS_DIR
+from rt_worker.worker import contract
 
 CHROMIUM = Path("/usr/bin/chromium")
 SHOTS = Path(__file__).resolve().parents[2] / "artifacts" / "screenshots"
@@ -326,6 +327,22 @@ def test_bad_cycle_csv_shows_the_reason(console, tmp_path):
     page.click("#cy-delete")
     page.click("#cy-delete")  # the second click confirms
     expect(page.locator('#cy-table tr[data-name="ramp-test"]')).to_have_count(0)
+
+
+def test_console_takes_run_states_and_settable_values_from_the_contract(console):
+    c = console("operator")
+    states = json.dumps(list(contract.RUN_STATES))
+    got = c.page.evaluate(f"""async () => {{
+      const d = await import("/js/dom.js");  // the page's own module instance: what its views use
+      return {{ active: [...d.ACTIVE_STATES], classes: Object.fromEntries({states}.map((s) => [s, d.stateClass(s)])) }};
+    }}""")
+    assert got["active"] == list(contract.RUN_ACTIVE)
+    assert got["classes"] == {s: f"st-{kind}" for s, kind in contract.RUN_STATE_KIND.items()}
+    forms = c.page.locator("#values-card .setval").evaluate_all(
+        "fs => fs.map((f) => [f.dataset.name, f.querySelector('input').min, f.querySelector('input').max, "
+        "f.textContent])")
+    assert [f[:3] for f in forms] == [[s.name, f"{s.low:g}", f"{s.high:g}"] for s in contract.SETTABLE.values()]
+    assert all(s.label in f[3] for s, f in zip(contract.SETTABLE.values(), forms, strict=True))
 
 
 def test_schedule_editor_plots_before_saving(console):

@@ -172,6 +172,41 @@ def test_bus_config_parse():
             BusConfig.parse(bad)
 
 
+def test_bus_config_parse_any_interface_with_options():
+    assert BusConfig.parse("pcan:PCAN_USBBUS1,bitrate=500000") == BusConfig("pcan", "PCAN_USBBUS1",
+                                                                             {"bitrate": 500000})
+    assert BusConfig.parse("socketcan:can0,bitrate=250000").options["bitrate"] == 250000
+    cfg = BusConfig.parse("vector:0,app_name=CANalyzer,bitrate=500000,fd=true,sjw_abr=1.5")
+    assert (cfg.interface, cfg.channel) == ("vector", "0")
+    assert cfg.options == {"app_name": "CANalyzer", "bitrate": 500000, "fd": True, "sjw_abr": 1.5}
+    assert BusConfig.parse("kvaser:0").options == {}
+    assert BusConfig.parse("udp_multicast,port=43000") == BusConfig("udp_multicast", "239.74.163.2", {"port": 43000})
+    for text in ("pcan:PCAN_USBBUS1,bitrate=500000", "udp_multicast:ff15::1,port=43000", "socketcan:can0"):
+        assert str(BusConfig.parse(text)) == text  # what the summary and logs show reads back the same
+    # every interface python-can has (its entry-point plugins included) parses by name
+    for name in can.VALID_INTERFACES:
+        assert BusConfig.parse(f"{name}:0").interface == name
+
+
+def test_bus_config_parse_errors_are_clear():
+    with pytest.raises(ValueError, match=r"unknown interface 'pcan_usb' \(python-can knows: .*pcan.*socketcan"):
+        BusConfig.parse("pcan_usb:PCAN_USBBUS1")
+    for bad, why in (("pcan:X,bitrate", "key=value"), ("pcan:X,=5", "key=value"), ("pcan:X,bit rate=5", "key=value"),
+                     ("pcan:X,bitrate=", "key=value"), ("pcan:X,channel=Y", "given twice"),
+                     ("pcan:X,bitrate=1,bitrate=2", "given twice"), ("pcan:X,bitrate=500k", "positive integer"),
+                     ("pcan:X,bitrate=-1", "positive integer"), ("pcan:X,bitrate=5e5", "positive integer")):
+        with pytest.raises(ValueError, match=why):
+            BusConfig.parse(bad)
+
+
+def test_worker_cli_rejects_unknown_interface(capsys):
+    from rt_worker import cli
+
+    assert cli.main(["worker", "--scenario", "ftp75", "--clock", "batch", "--can", "can0"]) == cli.EXIT_BAD_INPUT
+    err = capsys.readouterr().err
+    assert "unknown interface 'can0'" in err and "socketcan" in err and "Traceback" not in err
+
+
 def test_open_errors_are_clear():
     with pytest.raises(RuntimeError, match=r"cannot open CAN bus nope:x for ECU"):
         CanNode("ECU", BusConfig("nope", "x"))
@@ -206,7 +241,7 @@ _ECHO_TCU = textwrap.dedent(
     # the TCU answers with values derived from what it received (identity maps, so exact on the wire)
     echo = [(TCU_TX.index(t), ECU_TX.index(e)) for t, e in (("turbine_speed_rpm", "engine_speed_rpm"),
             ("gear_actual", "gear_request"), ("torque_reduction_limit_nm", "torque_cut_applied_nm"))]
-    with CanNode("TCU", BusConfig("udp_multicast", options={"port": int(sys.argv[1])})) as node:
+    with CanNode("TCU", BusConfig.parse(sys.argv[1])) as node:  # the bus as `til worker --can` gives it
         print("ready", flush=True)
         t0 = last = time.monotonic()
         tick = 0
@@ -252,7 +287,7 @@ def multicast_port():
 
 def test_udp_multicast_echo_across_processes(multicast_port):
     proc = subprocess.Popen(
-        [sys.executable, "-c", _ECHO_TCU, str(multicast_port)],
+        [sys.executable, "-c", _ECHO_TCU, f"udp_multicast,port={multicast_port}"],
         cwd=REPO,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
@@ -279,7 +314,7 @@ def test_udp_multicast_echo_across_processes(multicast_port):
         sent = {k: {0.0} for k in pairs}  # 0 = before the TCU heard anything
         final = {k: echoed(k, v) for k, v in values(399 // 80).items()}
         seen = set()
-        with CanNode("ECU", BusConfig("udp_multicast", options={"port": multicast_port})) as ecu:
+        with CanNode("ECU", BusConfig.parse(f"udp_multicast:239.74.163.2,port={multicast_port}")) as ecu:
             t0 = time.monotonic()
             for tick in range(8000):  # 2 s at most; values change for 400 ticks, then hold until echoed
                 step_values = values(min(tick, 399) // 80)

@@ -193,7 +193,7 @@ def test_schedule_value_set_during_a_run_changes_the_road():
         run.close()
     tr = as_records(run.s.trace[: run.s.rows])
     assert np.all(tr["grade_pct"][tr["time_s"] < 0.99] == 0.0) and np.all(tr["grade_pct"][tr["time_s"] > 1.01] == 8.0)
-    with pytest.raises(ValueError, match="unknown schedule value"):
+    with pytest.raises(ValueError, match="unknown value"):
         run.set_value("gravity", 1.0)
     with pytest.raises(ValueError, match="outside"):
         run.set_value("mu_left", 0.0)

@@ -114,12 +114,13 @@ def test_batch_reports_the_same_alarm_events_as_stepped():
 
 def test_a_stuck_encoder_is_never_at_rest(monkeypatch):
     """The left dyno's encoder reads 5 rad/s whatever happens: the stop cannot be confirmed, the run faults."""
-    def stuck(bp, ps, ms, sp, st, b, tick, row, ring, k):
-        ticks.bench_tick(bp, ps, b, row)
-        b.meas[bi.M_OUT_SPEED_L] = 5.0
-        ticks.tick_finish(ms, sp, st, b, tick, row, ring, k)
+    plant_tick = ticks.bench_tick
 
-    monkeypatch.setattr(ticks, "tick_bench_and_finish", stuck)
+    def stuck(bp, ps, b, row):
+        plant_tick(bp, ps, b, row)
+        b.meas[bi.M_OUT_SPEED_L] = 5.0
+
+    monkeypatch.setattr(ticks, "bench_tick", stuck)  # the in-process bench adapter's plant tick
     monkeypatch.setattr(runner, "TEARDOWN_LIMIT_S", 2.0)
 
     def poll(run):

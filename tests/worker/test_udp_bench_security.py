@@ -136,7 +136,7 @@ def _went_on_normally(run, summary) -> None:
     (A reply may still come late on a loaded host: the worker's own timeout is not what is tested here.)"""
     assert summary["state"] == "finished", summary["events"][-1]
     assert run.bench_report["op"] == "ended" and "error" not in run.bench_report
-    assert run.bench_report["ticks"] == run.udp.stats["sent"] == run.s.tick > ATTACK_TICK
+    assert run.bench_report["ticks"] == run.bench.stats["sent"] == run.s.tick > ATTACK_TICK
 
 
 def _ftp75() -> dict:
@@ -150,10 +150,10 @@ def test_end_or_init_without_the_key_does_nothing(server):
         bare, wrong = intruders
         bare.send(b'{"op": "end"}')                                                       # today's protocol
         bare.send(b'{"op": "init", "scenario": {"name": "x"}, "duration_s": 1}')
-        wrong.seal({"op": "end", "session": run.udp.session})                             # a key of its own
+        wrong.seal({"op": "end", "session": run.bench.session})                             # a key of its own
         wrong.seal({"op": "hello", "nonce": 1})
-        wrong.tick(run.udp.session, run.udp.seq + 1, run.s.tick)
-        forged = bytearray(run.udp.out)                                                    # the worker's tick,
+        wrong.tick(run.bench.session, run.bench.seq + 1, run.s.tick)
+        forged = bytearray(run.bench.out)                                                    # the worker's tick,
         forged[HEADER.size] ^= 0x40                                                        # one bit changed
         bare.send(bytes(forged))
 
@@ -171,9 +171,9 @@ def test_a_valid_mac_from_a_second_address_is_refused(server):
     other = Raw(server, server.key)
 
     def attack(run):
-        other.seal({"op": "end", "session": run.udp.session})
+        other.seal({"op": "end", "session": run.bench.session})
         other.seal({"op": "hello", "nonce": 1})
-        other.tick(run.udp.session, run.udp.seq + 1, run.s.tick)   # would put the worker's next ticks out of order
+        other.tick(run.bench.session, run.bench.seq + 1, run.s.tick)   # would put the worker's next ticks out of order
 
     try:
         run, summary = _run_attacked(server, attack)
@@ -241,10 +241,10 @@ def test_a_replayed_datagram_is_refused(server):
         assert len(old.replies(5.0)) == 1
 
         def attack(run):  # from the worker's own socket (the right address): the old run's, then this run's own
-            this_init = Mac(server.key).seal({"op": "init", "session": run.udp.session,
+            this_init = Mac(server.key).seal({"op": "init", "session": run.bench.session,
                                               "scenario": _wire_scenario(run.s.scenario), "duration_s": 2.0})
-            for datagram in (old_init, old_tick, old_end, this_init, bytes(run.udp.out)):
-                run.udp.sock.send(datagram)
+            for datagram in (old_init, old_tick, old_end, this_init, bytes(run.bench.out)):
+                run.bench.sock.send(datagram)
 
         run, summary = _run_attacked(server, attack)
         _went_on_normally(run, summary)

@@ -5,8 +5,10 @@ import pytest
 
 from rt_worker import safety, scenario, sim
 from rt_worker.signals import as_records
+from rt_worker.worker.contract import TRANSITIONS as ALLOWED
+from rt_worker.worker.contract import WORKER_STATES as STATES
 from rt_worker.worker.ipc import MemoryPublisher
-from rt_worker.worker.runner import ALLOWED, STATES, StateMachine, WorkerRun
+from rt_worker.worker.runner import StateMachine, WorkerRun
 
 SCENARIO = "shift-quality"   # tip-in / tip-out: shifts, torque cuts, CAN traffic both ways
 DURATION_S = 10.0
@@ -167,8 +169,12 @@ def test_an_error_in_the_loop_ends_faulted_with_the_torque_cut():
     assert run.s.buf.setp[0] == 0.0 and run.s.safety_state.s[safety.S_DONE] == 1.0
 
 
-def test_udp_bench_refuses_a_process_local_can_bus():
+def test_udp_bench_refuses_a_process_local_can_bus(tmp_path):
+    from rt_worker.worker.bench_auth import ensure_key
     from rt_worker.worker.can_bus import BusConfig
+    from rt_worker.worker.udp_bench import BenchAddress
 
+    ensure_key(tmp_path / "bench.key")  # the adapter reads its key when it is made, before the bus is checked
     with pytest.raises(ValueError, match="virtual"):
-        WorkerRun(scenario.load(SCENARIO), "batch", "udp", 1.0, can=BusConfig("virtual", "x"))
+        WorkerRun(scenario.load(SCENARIO), "batch", "udp", 1.0, can=BusConfig("virtual", "x"),
+                  bench_address=BenchAddress("127.0.0.1", 9, tmp_path / "bench.key"))

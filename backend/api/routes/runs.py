@@ -13,7 +13,8 @@ from backend.api.deps import DB, CsvQuery, Downloader, Manager, Operator, Ticket
 from backend.db import OperatorAction, RunRow
 from backend.schemas import ActionOut, RunDetail, RunIn, RunOut, SetIn, StopOut, TicketIn, TicketOut
 from backend.services import catalog, exports
-from backend.services.runs import ACTIVE
+from rt_worker.worker.contract import RUN_ACTIVE as ACTIVE
+from rt_worker.worker.contract import SETTABLE
 
 router = APIRouter(tags=["runs"])
 FILES = {"mcap": ("run.mcap", "application/octet-stream"), "rrd": ("run.rrd", "application/octet-stream"),
@@ -96,7 +97,9 @@ def stop_run(run_id: str, db: DB, manager: Manager, who: Operator) -> StopOut:
 
 
 @router.post("/runs/{run_id}/values", response_model=SetIn, summary="Change grade or mu during a run",
-             description="Overrides the schedule's value from now on (grade_pct -40..40, mu 0.01..1.5).")
+             description="Overrides the schedule's value from now on ("
+                         + ", ".join(f"{v.name} {v.low:g}..{v.high:g} [{v.unit}]" for v in SETTABLE.values())
+                         + "; GET /api/contract lists them).")
 def set_value(run_id: str, item: SetIn, db: DB, manager: Manager, who: Operator) -> SetIn:
     _get(db, run_id)
     return SetIn(**manager.set_value(run_id, item.name, item.value, who.name))

@@ -3,7 +3,7 @@
 // header and this view never disagree about the run's state.
 
 import { api } from "../api.js";
-import { $, ACTIVE_STATES, clearMsg, el, fmt, showError, showOk, STATE_CLASS } from "../dom.js";
+import { $, ACTIVE_STATES, clearMsg, contract, displayUnit, el, fmt, showError, showOk, stateClass } from "../dom.js";
 import { can, on, setRun, state, unitOf } from "../store.js";
 import { DriverAid, TOL_KMH } from "./driver-aid.js";
 import { LiveCharts } from "./live-charts.js";
@@ -48,10 +48,18 @@ function initControls() { // the scenario list is read by show(), each time the 
     if (state.run) state.run.restAck = true; // for this run only: the next one is judged by its own summary
     updateButtons();
   });
-  for (const form of document.querySelectorAll("#values-card .setval")) {
-    form.addEventListener("submit", (e) => { e.preventDefault(); setValue(form); });
-  }
+  $("#setval-forms").replaceChildren(...contract.settable.map(setValueForm));
   updateButtons();
+}
+
+// One value the contract says may be set during a run, with its range and unit.
+function setValueForm(v) {
+  const form = el("form", { class: "setval", dataset: { name: v.name } },
+    el("label", {}, `${v.label} `, el("input", { type: "number", step: "any", min: v.low, max: v.high, required: true }),
+      ` ${displayUnit(v.unit)}`),
+    el("button", { type: "submit" }, "Set"));
+  form.addEventListener("submit", (e) => { e.preventDefault(); setValue(form); });
+  return form;
 }
 
 export async function loadScenarios() {
@@ -163,7 +171,7 @@ function updateButtons() {
 async function onRun(run) {
   const big = $("#live-state");
   big.textContent = run.state;
-  big.className = `big-state ${STATE_CLASS[run.state] || "st-idle"}`;
+  big.className = `big-state ${stateClass(run.state)}`;
   big.dataset.state = run.state;
   $("#live-reason").textContent = run.reason || "";
   const rest = $("#live-rest"); // from the summary's safety.at_rest only (store.js restOf), never the reason text
@@ -217,7 +225,7 @@ function renderTiming(t) {
   box.querySelector(".ro-val").textContent = `${fmt(t.p99_us, 0)} / ${fmt(t.max_us, 0)}`;
   $("#ro-overruns").textContent = `overruns: ${t.overruns ?? "—"} · p50 ${fmt(t.p50_us, 0)} · p99.9 ${fmt(t.p999_us, 0)} µs` +
     ` (period ${fmt(t.period_us, 0)} µs)`;
-  box.className = `ro ${t.p99_us > (t.period_us || 250) || t.overruns > 0 ? "warn" : "good"}`;
+  box.className = `ro ${t.p99_us > (t.period_us || contract.tick_period_s * 1e6) || t.overruns > 0 ? "warn" : "good"}`;
 }
 
 function logEvent(what, detail, simTime) {

@@ -3,15 +3,17 @@
 // empty list is the default: µ 1.0, grade 0 %) before anything is saved.
 
 import { api, locatedErrors } from "../api.js";
-import { $, armed, clearMsg, el, fmtTime, showError, showOk } from "../dom.js";
+import { $, armed, clearMsg, contract, displayUnit, el, fmtTime, showError, showOk } from "../dom.js";
 import { staticPlot } from "../charts.js";
 import { can } from "../store.js";
 
-const SERIES = [
-  { key: "mu_left", label: "µ left", unit: "–", def: 1.0, color: "#4fc3f7" },
-  { key: "mu_right", label: "µ right", unit: "–", def: 1.0, color: "#ffb74d" },
-  { key: "grade_pct", label: "grade", unit: "%", def: 0.0, color: "#81c784" },
-];
+const COLORS = ["#4fc3f7", "#ffb74d", "#81c784", "#e57373"];
+
+// The schedule's series: the values the contract says a run can follow (and be set to), with their ranges.
+function seriesOf() {
+  return contract.settable.map((v, i) => ({ key: v.name, label: v.label, unit: displayUnit(v.unit), def: v.default,
+    low: v.low, high: v.high, color: COLORS[i % COLORS.length] }));
+}
 let current = null;
 
 export function init() {
@@ -58,11 +60,12 @@ function linear(points, x, def) {
 export function schedulePlot(box, body, height = 240) {
   const basis = body.basis === "distance" ? "distance" : "time";
   const xs = new Set([0]);
-  for (const s of SERIES) for (const p of body[s.key] || []) if (Number.isFinite(p[0])) xs.add(p[0]);
+  const all = seriesOf();
+  for (const s of all) for (const p of body[s.key] || []) if (Number.isFinite(p[0])) xs.add(p[0]);
   const last = Math.max(...xs);
   xs.add(last > 0 ? last * 1.15 : basis === "time" ? 60 : 500); // show the hold after the last point
   const x = [...xs].sort((a, b) => a - b);
-  const series = SERIES.map((s) => ({ label: `${s.label}${(body[s.key] || []).length ? "" : " (default)"}`, unit: s.unit,
+  const series = all.map((s) => ({ label: `${s.label}${(body[s.key] || []).length ? "" : " (default)"}`, unit: s.unit,
     color: s.color, dash: (body[s.key] || []).length ? undefined : [4, 4], values: x.map((v) => linear(body[s.key], v, s.def)) }));
   return staticPlot(box, { label: basis, unit: basis === "time" ? "s" : "m", values: x }, series, { height });
 }
@@ -100,7 +103,7 @@ function edit(s) {
   const grid = el("div", { class: "form-grid" },
     fld("name", "Name", el("input", { id: "sd-name", value: s.name, disabled: ro })),
     fld("basis", "Basis (the x of every point)", basis),
-    ...SERIES.map((x) => fld(x.key, `${x.label} [${x.unit}]: one "x, value" per line${x.unit === "–" ? " (0.01..1.5)" : " (±40)"}`,
+    ...seriesOf().map((x) => fld(x.key, `${x.label} [${x.unit}]: one "x, value" per line (${x.low}..${x.high})`,
       el("textarea", { id: `sd-${x.key}`, rows: 6, disabled: ro, value: toLines(s.body[x.key]) }))));
   const plot = el("div", { class: "plot", id: "sd-plot" });
   const general = el("div", { class: "msg", hidden: true, id: "sd-general" });
@@ -138,7 +141,7 @@ function fieldError(key, text) {
 
 function collect() {
   const body = { basis: $("#sd-basis").value };
-  for (const s of SERIES) body[s.key] = parseLines($(`#sd-${s.key}`).value, s.key);
+  for (const s of seriesOf()) body[s.key] = parseLines($(`#sd-${s.key}`).value, s.key);
   return body;
 }
 

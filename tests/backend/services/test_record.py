@@ -38,7 +38,7 @@ def test_sim_out_archives_the_same_run_as_til_sim(tmp_path):
 
 
 def test_sim_out_needs_an_mcap_name(tmp_path):
-    p = subprocess.run([sys.executable, "-m", "rt_worker.cli", "sim", "coastdown", "--out", str(tmp_path / "x.txt")],
+    p = subprocess.run([sys.executable, "-m", "til_cli", "sim", "coastdown", "--out", str(tmp_path / "x.txt")],
                        capture_output=True, text=True)
     assert p.returncode == 2 and "MCAP" in p.stderr
     assert not (tmp_path / "x.txt").exists()

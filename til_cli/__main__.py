@@ -1,0 +1,5 @@
+import sys
+
+from til_cli import main
+
+sys.exit(main())
