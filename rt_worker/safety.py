@@ -384,8 +384,10 @@ def longest_ramp_s(sp: SafetyParams) -> float:
     return max(-sp.speed_lo_rad_s, sp.speed_hi_rad_s) / sp.stop_decel_rad_s2
 
 
+@njit(cache=True, inline="always")
 def setpoints_at_rest(sp: SafetyParams, st: SafetyState, setp: np.ndarray) -> bool:
-    """The stop's own setpoints at rest (all a worker can say once the bench link is lost)."""
-    return bool(st.s[S_ACTIVE] and setp[bi.SP_IN_TORQUE_MEAN_NM] == 0.0
-                and abs(setp[bi.SP_OUT_SPEED_L]) < sp.rest_speed_rad_s
-                and abs(setp[bi.SP_OUT_SPEED_R]) < sp.rest_speed_rad_s)
+    """The stop's own setpoints at rest (all a worker can say once the bench link is lost); also in the
+    compiled loop (worker/paced.py)."""
+    return (st.s[S_ACTIVE] != 0.0 and setp[bi.SP_IN_TORQUE_MEAN_NM] == 0.0
+            and abs(setp[bi.SP_OUT_SPEED_L]) < sp.rest_speed_rad_s
+            and abs(setp[bi.SP_OUT_SPEED_R]) < sp.rest_speed_rad_s)

@@ -7,10 +7,11 @@ from numba import njit
 from numba.core.errors import NumbaError
 
 from rt_worker import sim
-from rt_worker.worker import paced, ticks
+from rt_worker.worker import bench_serve, paced, ticks, wire
 
-ENTRY_POINTS = [sim.run_ticks, ticks.tick_model, ticks.bench_tick, ticks.tick_finish, ticks.bench_server_step,
-                paced.run_paced, paced.empty_loop]
+ENTRY_POINTS = [sim.run_ticks, ticks.tick_model, ticks.bench_tick, ticks.tick_finish, bench_serve.serve_ticks,
+                paced.run_paced, paced.empty_loop, wire.pack_request, wire.parse_reply, wire.parse_request,
+                wire.pack_reply, wire.udp_send, wire.udp_recv, wire.udp_recvfrom, wire.udp_sendto]
 
 
 @pytest.mark.parametrize("fn", ENTRY_POINTS, ids=lambda f: f.py_func.__name__)

@@ -52,10 +52,14 @@ class Bench(ABC):
                         clock then runs whole blocks of the til-sim step (sim.run_ticks) without calling exchange
       remote_tcu        True: the TCU lives with the bench, so the ECU's CAN bus must leave this process
                         (not python-can's `virtual`); False: the adapter runs the TCU's CAN node itself
+      compiled_link     True: the adapter speaks docs/bench-protocol.md, so the real-time clock runs the
+                        exchange inside the compiled loop (worker/paced.py) from link_arrays(), and hands the
+                        counters back through absorb_link(); exchange() then serves the other clocks
     """
 
     in_process_plant = False
     remote_tcu = True
+    compiled_link = False
 
     @abstractmethod
     def connect(self, s, can) -> None:
@@ -69,6 +73,13 @@ class Bench(ABC):
         """One tick: send b.setp (N_SETPOINTS, the model half's setpoints); fill b.meas (N_MEASUREMENTS) and the
         sim.BENCH_CHANNELS of the trace row. An in-process bench also runs the TCU's CAN node and the TCU
         emulation signals b.tcu_rx / b.tcu_tx. False: no answer this tick (b.meas keeps the last one)."""
+
+    def link_arrays(self) -> tuple:
+        """compiled_link adapters: run_paced's link arguments (worker/paced.make_link) for the connected link."""
+        raise NotImplementedError(f"{type(self).__name__} has no compiled link")
+
+    def absorb_link(self, lk: np.ndarray) -> None:  # noqa: B027 - only compiled_link adapters have one
+        """compiled_link adapters: take the compiled loop's link counters (paced.LK_*) back after the loop."""
 
     @property
     def link_failed(self) -> bool:

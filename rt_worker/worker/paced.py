@@ -27,9 +27,10 @@ from numba.core import cgutils
 from numba.extending import intrinsic
 
 from rt_worker import safety, sim
+from rt_worker.bench import interface as bi
 from rt_worker.bench import plant
 from rt_worker.model import can_link
-from rt_worker.worker import clock
+from rt_worker.worker import clock, handover, wire
 
 CLOCK_MONOTONIC = 1   # the clock time.monotonic_ns() reads on Linux
 
@@ -72,6 +73,13 @@ X_RUNNING, X_END, X_DONE, X_LIMIT, X_QUIT = 0, 1, 2, 3, 4
 CMD_STOP = 1.0        # a = safety.R_* reason
 CMD_SET = 2.0         # a = side.M_* slot of the model's misc state, b = value
 N_CMDS = 1024         # ring of commands (the service thread never writes more than this ahead of the loop)
+
+# link slots (int64 `lk`): the bench's UDP link in this loop (worker/wire.py); LK_FD < 0: the in-process plant
+LK_FD, LK_SEQ, LK_TIMEOUT_NS, LK_MAX_LOST, LK_FAILED = range(5)
+LK_SENT, LK_RECEIVED, LK_LOST, LK_LATE, LK_REJECTED, LK_CONSECUTIVE, LK_MAX_CONSECUTIVE, LK_LAST_OK = range(5, 13)
+N_LK = 13
+LINK_STATS = ("sent", "received", "lost", "late", "rejected", "consecutive_lost", "max_consecutive_lost",
+              "last_ok_tick")   # udp_bench's stats keys, LK_SENT.. in order
 
 # lat slots
 L_TICKS, L_MAX_NS, L_OVERRUNS, L_STALLS, L_LATE_PREV, L_WORK_MAX_NS = range(6)
@@ -133,11 +141,59 @@ def _apply_commands(ctl, cmds, st, ms, tick):
         ctl[C_CMD_READ] += 1
 
 
+@njit(nogil=True, cache=True, inline="always")
+def _exchange(lk, session, mac, scratch, outb, inb, reply, b, row, tick, ts):
+    """One tick over the bench's UDP link (docs/bench-protocol.md, worker side): send the setpoints, spin on the
+    socket until the reply with this seq or the deadline; fill b.meas and the bench's trace channels. A tick with
+    no reply in time is lost (b.meas keeps the last values); MAX lost in a row and the link has failed."""
+    seq = (lk[LK_SEQ] + 1) & 0xFFFFFFFF
+    lk[LK_SEQ] = seq
+    n = wire.pack_request(outb, False, session[0], seq, tick, b.setp, mac, scratch)
+    if wire.udp_send(lk[LK_FD], outb, n) == n:
+        lk[LK_SENT] += 1
+    deadline = now_ns(ts) + lk[LK_TIMEOUT_NS]
+    got = False
+    while True:
+        m = wire.udp_recv(lk[LK_FD], inb)
+        if m > 0:
+            status = wire.parse_reply(inb, m, session[0], seq, reply, mac, scratch)
+            if status == wire.OK:
+                got = True
+                break
+            if status == wire.OTHER_SEQ:
+                lk[LK_LATE] += 1
+            else:
+                lk[LK_REJECTED] += 1
+        elif now_ns(ts) > deadline:
+            break
+    if got:
+        lk[LK_RECEIVED] += 1
+        lk[LK_CONSECUTIVE] = 0
+        lk[LK_LAST_OK] = tick
+        n_meas = b.meas.shape[0]
+        for i in range(n_meas):
+            b.meas[i] = reply[i]
+        chans = sim.BENCH_CHANNELS
+        for k in range(chans.shape[0]):
+            row[chans[k]] = reply[n_meas + k]
+    else:
+        lk[LK_LOST] += 1
+        lk[LK_CONSECUTIVE] += 1
+        if lk[LK_CONSECUTIVE] > lk[LK_MAX_CONSECUTIVE]:
+            lk[LK_MAX_CONSECUTIVE] = lk[LK_CONSECUTIVE]
+    if lk[LK_CONSECUTIVE] >= lk[LK_MAX_LOST]:
+        lk[LK_FAILED] = 1
+
+
 @njit(nogil=True, **sim.NO_NRT)
 def run_paced(mp, ms, prog, bp, ps, sp, st, can_e, can_t, b, decim, trace, row, ring, can_ring, ctl, cmds, lat,
-              lat_bins, work_bins, ts, period_ns):
-    """Tick on the schedule ctl[C_NEXT_NS] + k * period_ns from tick ctl[C_TICK] until an exit (C_EXIT)."""
+              lat_bins, work_bins, ts, period_ns, lk, session, mac, scratch, outb, inb, reply, rx_seq, rx):
+    """Tick on the schedule ctl[C_NEXT_NS] + k * period_ns from tick ctl[C_TICK] until an exit (C_EXIT). The bench
+    is this process's plant (lk[LK_FD] < 0: the in-loop CAN link model carries the TCU's frames) or the UDP link
+    (the TCU is on the bench's side: the service thread hands its CAN signals over through rx_seq/rx,
+    worker/handover.py)."""
     ss = st.s
+    udp = lk[LK_FD] >= 0
     n_ecu = b.ecu_tx.shape[0]
     n_tcu = b.tcu_tx.shape[0]
     nxt = ctl[C_NEXT_NS]
@@ -154,11 +210,20 @@ def run_paced(mp, ms, prog, bp, ps, sp, st, can_e, can_t, b, decim, trace, row, 
             safety.begin(st, safety.R_WATCHDOG)
         # the tick, as sim.run_ticks
         sim.model_half(mp, ms, prog, sp, st, tick, b)
-        can_link.can_link_step_spec(tick, b.ecu_tx, b.tcu_rx, can_e)
-        plant.step(bp, ps, b.setp, b.tcu_rx, b.meas, b.tcu_tx, sim.DT)
-        can_link.can_link_step_spec(tick, b.tcu_tx, b.ecu_rx, can_t)
-        sim.record_bench(row, ps)
+        if not udp:
+            can_link.can_link_step_spec(tick, b.ecu_tx, b.tcu_rx, can_e)
+            plant.step(bp, ps, b.setp, b.tcu_rx, b.meas, b.tcu_tx, sim.DT)
+            can_link.can_link_step_spec(tick, b.tcu_tx, b.ecu_rx, can_t)
+            sim.record_bench(row, ps)
+        elif lk[LK_FAILED] == 0:   # a dead link is not waited on: the drives' communication-loss reaction acts
+            _exchange(lk, session, mac, scratch, outb, inb, reply, b, row, tick, ts)
+            if lk[LK_FAILED] != 0:   # a fault stop: it overrides a stop already running, keeps its ramps
+                if ss[safety.S_ACTIVE] == 0.0:
+                    safety.begin(st, safety.R_FAULT)
+                ss[safety.S_REASON] = safety.R_FAULT
         sim.finish_half(ms, sp, st, b, tick, row)
+        if udp:
+            handover.take(rx_seq, rx, b.ecu_rx)
         r = tick % ring.shape[0]
         for c in range(row.shape[0]):
             ring[r, c] = row[c]
@@ -181,7 +246,7 @@ def run_paced(mp, ms, prog, bp, ps, sp, st, can_e, can_t, b, decim, trace, row, 
         # after the step
         if ss[safety.S_ACTIVE] != 0.0 and ctl[C_STOP_TICK] == 0:
             ctl[C_STOP_TICK] = tick
-        if ss[safety.S_DONE] != 0.0:
+        if ss[safety.S_DONE] != 0.0 or (lk[LK_FAILED] != 0 and safety.setpoints_at_rest(sp, st, b.setp)):
             ctl[C_EXIT] = X_DONE
         elif tick == ctl[C_END_TICK] and ss[safety.S_ACTIVE] == 0.0 and ctl[C_END_SEEN] == 0:
             ctl[C_END_SEEN] = 1
@@ -193,6 +258,19 @@ def run_paced(mp, ms, prog, bp, ps, sp, st, can_e, can_t, b, decim, trace, row, 
         if ctl[C_EXIT] != X_RUNNING:
             ctl[C_NEXT_NS] = nxt
             return tick
+
+
+N_REPLY = bi.N_MEASUREMENTS + len(sim.BENCH_CHANNELS)   # values in a bench reply (docs/bench-protocol.md)
+
+
+def make_link(fd: int = -1, session: int = 0, key: bytes = bytes(32), timeout_ns: int = 0, max_lost: int = 1):
+    """The link arguments of run_paced (lk, session, mac, scratch, outb, inb, reply): fd < 0 for the in-process
+    plant (the arrays then only keep the signature one)."""
+    lk = np.zeros(N_LK, dtype=np.int64)
+    lk[LK_FD], lk[LK_TIMEOUT_NS], lk[LK_MAX_LOST], lk[LK_LAST_OK] = fd, timeout_ns, max_lost, -1
+    return (lk, np.array([session], dtype=np.uint64), wire.mac_state(key), wire.make_scratch(),
+            np.zeros(wire.datagram_size(bi.N_SETPOINTS), dtype=np.uint8),
+            np.zeros(wire.datagram_size(N_REPLY) + 64, dtype=np.uint8), np.zeros(N_REPLY))
 
 
 def make_ctl(end_tick: int, limit_tick: int) -> np.ndarray:

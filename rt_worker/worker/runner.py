@@ -11,6 +11,9 @@ Clocks:
   on a pinned core, GIL released: pace -> commands -> watchdog -> sim.run_ticks's tick (the in-loop CAN link
   model) -> trace and CAN rings. This thread serves the rings meanwhile (worker/service.py): the backend's
   commands in, blocks, CAN frames (replayed through python-can from the ring), trips, timing and state events out.
+- `realtime` with a bench that speaks the wire protocol (compiled_link: the `udp` adapter): the same compiled
+  loop with the bench exchange in it (worker/wire.py) instead of the plant; the ECU's frames leave through the
+  CAN ring and python-can, the remote TCU's come back decoded through an rx slot (service thread).
 - `realtime` with any other bench: the loop per tick, in Python around the numba halves (worker/ticks.py): pace
   -> commands -> watchdog -> model half -> ECU CAN frames -> bench exchange (the adapter: bench/interface.py) ->
   finish half -> ECU CAN frames back -> trace ring, block publish, events.
@@ -35,7 +38,7 @@ import numpy as np
 
 from rt_worker import safety, sim
 from rt_worker.signals import N_CHANNELS
-from rt_worker.worker import bench_adapters, contract, paced, service, ticks
+from rt_worker.worker import bench_adapters, contract, handover, paced, service, ticks
 from rt_worker.worker.can_bus import BusConfig, CanNode
 from rt_worker.worker.clock import PERIOD_NS, Lateness, RealtimeSetup, busy_wait_until
 from rt_worker.worker.contract import BLOCK_TICKS, TIMING_EVENT_TICKS
@@ -81,7 +84,8 @@ class WorkerRun:
                                                                                max_lost))
         self.clock, self.bench_kind = clock, bench
         self.blockwise = clock == "batch" and self.bench.in_process_plant
-        self._paced = clock == "realtime" and self.bench.in_process_plant   # the compiled loop (worker/paced.py)
+        # the compiled loop (worker/paced.py): the in-process plant, or a bench link it runs itself
+        self._paced = clock == "realtime" and (self.bench.in_process_plant or self.bench.compiled_link)
         self.sm = machine or StateMachine()
         self._ev0 = len(self.sm.events)
         self.publisher = publisher
@@ -144,7 +148,8 @@ class WorkerRun:
                             copy.deepcopy(s.can_t), b, s.decim, np.zeros_like(s.trace[:1]), row,
                             np.zeros((BLOCK_TICKS, N_CHANNELS)), np.zeros((BLOCK_TICKS, n_can)), ctl,
                             np.zeros((paced.N_CMDS, 3)), self.lateness.counters(), np.zeros_like(self.lateness.bins),
-                            np.zeros_like(self.lateness.work_bins), np.zeros(2, dtype=np.int64), PERIOD_NS)
+                            np.zeros_like(self.lateness.work_bins), np.zeros(2, dtype=np.int64), PERIOD_NS,
+                            *paced.make_link(), *handover.make(b.ecu_rx))
         safety.begin(st, safety.R_STOP)  # a numba dispatcher too: its first call would stall a tick
 
     # commands from the backend (any thread-free caller between ticks)

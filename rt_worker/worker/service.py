@@ -22,7 +22,7 @@ import numpy as np
 
 from rt_worker import safety, sim
 from rt_worker.signals import N_CHANNELS
-from rt_worker.worker import paced
+from rt_worker.worker import handover, paced
 from rt_worker.worker.clock import PERIOD_NS, RealtimeSetup
 
 
@@ -43,10 +43,12 @@ def run(wr, poll, heartbeat) -> None:
         ctl[paced.C_HEARTBEAT_NS] = int(heartbeat() * 1e9)
     lat = wr.lateness.counters()
     wr._ctl, wr._cmds = ctl, np.zeros((paced.N_CMDS, 3))
+    link = paced.make_link() if wr.bench.in_process_plant else wr.bench.link_arrays()
+    rx = handover.make(b.ecu_rx)   # the remote TCU's signals, from the service thread to the loop
     errors: list[BaseException] = []
     loop = threading.Thread(target=_loop_thread, name="til-rt-loop", daemon=True,
-                            args=(wr, ring, can_ring, ctl, lat, errors))
-    svc = _Service(wr, ring, can_ring, n_ecu, lat, ctl)
+                            args=(wr, ring, can_ring, ctl, lat, errors, link, rx))
+    svc = _Service(wr, ring, can_ring, n_ecu, lat, ctl, rx)
     loop.start()   # (it inherits this thread's cores and pins itself to the last: RealtimeSetup)
     cores = os.sched_getaffinity(0)
     if len(cores) > 1:   # this thread keeps off the loop's core
@@ -66,6 +68,10 @@ def run(wr, poll, heartbeat) -> None:
             raise
     finally:
         os.sched_setaffinity(0, cores)
+        if not wr.bench.in_process_plant:
+            wr.bench.absorb_link(link[0])
+            if wr.bench.link_failed and wr.fault is None:
+                wr.fault = f"bench link: {wr.bench.failure}"
         wr.lateness.load(lat)
         wr._ctl = wr._cmds = None
         s.tick, s.rows = int(ctl[paced.C_TICK]), int(ctl[paced.C_ROWS])
@@ -77,11 +83,11 @@ def run(wr, poll, heartbeat) -> None:
     wr._end(s.tick)
 
 
-def _loop_thread(wr, ring, can_ring, ctl, lat, errors) -> None:
+def _loop_thread(wr, ring, can_ring, ctl, lat, errors, link, rx) -> None:
     s = wr.s
     args = (s.params.model, s.ms, s.prog, s.params.bench, s.ps, s.safety, s.safety_state, s.can_e, s.can_t, s.buf,
             s.decim, s.trace, s.row, ring, can_ring, ctl, wr._cmds, lat, wr.lateness.bins, wr.lateness.work_bins,
-            np.zeros(2, dtype=np.int64), PERIOD_NS)
+            np.zeros(2, dtype=np.int64), PERIOD_NS, *link, *rx)
     try:
         with RealtimeSetup() as rt:
             wr.setup_notes = rt.notes
@@ -108,12 +114,13 @@ def _snapshot(s, tick: int, rows: int):
 class _Service:
     """What the service thread does with the rings each time it looks (no allocation per tick: per block)."""
 
-    def __init__(self, wr, ring, can_ring, n_ecu, lat, ctl):
+    def __init__(self, wr, ring, can_ring, n_ecu, lat, ctl, rx):
         self.wr, self.ring, self.can_ring, self.n_ecu, self.lat, self.ctl = wr, ring, can_ring, n_ecu, lat, ctl
+        self.rx = rx
         self.published = self.can_done = self.can_seen = 0
         self.next_timing = 0
         self.tcu_rx = np.zeros(wr.s.buf.tcu_rx.shape[0])
-        self.ecu_rx = np.zeros(wr.s.buf.ecu_rx.shape[0])
+        self.ecu_rx = wr.s.buf.ecu_rx.copy()   # what the ECU node has decoded so far (its start values first)
 
     def serve(self, ring_tick: int, final: bool) -> None:
         from rt_worker.worker import runner
@@ -159,4 +166,5 @@ class _Service:
         if tcu is not None:
             tcu.receive_into(self.tcu_rx)
             tcu.send_due(tick, vals[self.n_ecu:])
-        wr.ecu.receive_into(self.ecu_rx)
+        if wr.ecu.receive_into(self.ecu_rx) and not wr.bench.in_process_plant:
+            handover.publish(*self.rx, self.ecu_rx)   # the remote TCU's frames are the loop's input

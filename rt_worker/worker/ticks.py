@@ -23,7 +23,8 @@ def tick_model(mp, ms, prog, sp, st, tick, b):
 @njit(**sim.NO_NRT)
 def bench_tick(bp, ps, b, row):
     """The simulated bench's tick: plant step and its trace channels. The in-process bench adapter calls it
-    (worker/inprocess_bench.py), bench_server_step below calls it (not inlined), so the plant compiles once."""
+    (worker/inprocess_bench.py), the bench server's loop calls it (worker/bench_serve.py: not inlined, so the plant
+    compiles once)."""
     plant.step(bp, ps, b.setp, b.tcu_rx, b.meas, b.tcu_tx, sim.DT)
     sim.record_bench(row, ps)
 
@@ -34,14 +35,3 @@ def tick_finish(ms, sp, st, b, tick, row, ring, ring_row):
     sim.finish_half(ms, sp, st, b, tick, row)
     for c in range(row.shape[0]):
         ring[ring_row, c] = row[c]
-
-
-@njit(**sim.NO_NRT)
-def bench_server_step(bp, ps, b, row, out, n_meas):
-    """The bench process's tick: out = measurements then the BENCH_CHANNELS of the row."""
-    bench_tick(bp, ps, b, row)
-    for i in range(n_meas):
-        out[i] = b.meas[i]
-    chans = sim.BENCH_CHANNELS
-    for k in range(chans.shape[0]):
-        out[n_meas + k] = row[chans[k]]

@@ -38,6 +38,7 @@ import math
 import socket
 import struct
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import NamedTuple
@@ -51,7 +52,6 @@ from rt_worker.bench import tcu
 from rt_worker.bench.interface import Bench
 from rt_worker.worker.bench_auth import TAG_BYTES, Mac, ensure_key, load_key, nonce
 from rt_worker.worker.can_bus import BusConfig, CanNode
-from rt_worker.worker.ticks import bench_server_step
 
 DEFAULT_KEY_FILE = Path("data/bench.key")  # beside the backend's default DATA folder (git-ignored)
 
@@ -105,12 +105,17 @@ def from_settings(settings) -> UdpBench:
 
 
 class UdpBench(Bench):
-    """The worker's side of the link. address: a BenchAddress, or (host, port) with the default key file."""
+    """The worker's side of the link. address: a BenchAddress, or (host, port) with the default key file. On the
+    realtime clock the ticks' exchange runs in the compiled loop (worker/paced.py with worker/wire.py: the same
+    datagrams, deadlines and counters as _roundtrip here, which serves the warm-up and the other clocks)."""
+
+    compiled_link = True
 
     def __init__(self, address=DEFAULT_ADDRESS, reply_timeout_s: float = REPLY_TIMEOUT_REALTIME_S,
                  max_consecutive_lost: int = MAX_CONSECUTIVE_LOST):
         address = BenchAddress(*address)
-        self.mac = Mac(load_key(address.key_file))
+        self._key = load_key(address.key_file)
+        self.mac = Mac(self._key)
         self.address = (address.host, address.port)
         self.reply_timeout_ns = int(reply_timeout_s * 1e9)
         self.max_consecutive_lost = max_consecutive_lost
@@ -275,6 +280,24 @@ class UdpBench(Bench):
         st["lost"] += 1
         return False
 
+    def link_arrays(self) -> tuple:
+        from rt_worker.worker import paced
+
+        link = paced.make_link(self.sock.fileno(), self.session, self._key, self.reply_timeout_ns,
+                               self.max_consecutive_lost)
+        lk = link[0]
+        lk[paced.LK_SEQ] = self.seq
+        for k, name in enumerate(paced.LINK_STATS):
+            lk[paced.LK_SENT + k] = self.stats[name]
+        return link
+
+    def absorb_link(self, lk) -> None:
+        from rt_worker.worker import paced
+
+        self.seq = int(lk[paced.LK_SEQ])
+        for k, name in enumerate(paced.LINK_STATS):
+            self.stats[name] = int(lk[paced.LK_SENT + k])
+
     @property
     def link_failed(self) -> bool:
         return self.stats["consecutive_lost"] >= self.max_consecutive_lost
@@ -319,6 +342,7 @@ class BenchServer:
             raise ValueError("bench-server --can: a `virtual` bus stays inside this process, the worker's ECU "
                              "cannot reach it (use udp_multicast, or a real bus)")
         self.mac = Mac(key)
+        self.key = key
         self.can = can
         self.pinned = peer
         self.drop_after_ticks = drop_after_ticks  # fault injection: stop answering after this many ticks
@@ -332,12 +356,9 @@ class BenchServer:
         self.inb = bytearray(65536)
         self._tick_body = memoryview(self.inb)[: TICK_SIZE - TAG_BYTES]
         self._tick_tag = memoryview(self.inb)[TICK_SIZE - TAG_BYTES: TICK_SIZE]
-        self._setp_in = np.frombuffer(self.inb, dtype=np.float64, count=bi.N_SETPOINTS, offset=HEADER.size)
-        self.out = bytearray(REPLY_SIZE)
-        self.out_view = np.frombuffer(self.out, dtype=np.float64, count=N_REPLY, offset=HEADER.size)
-        self._out_body = memoryview(self.out)[: REPLY_SIZE - TAG_BYTES]
         self.run = None
         self.tcu = None
+        self._loop = None         # the run's compiled tick loop (_RunLoop)
         self.ticks = 0
         self.warmups = 0
         self.peer = None          # the address whose init set the run up
@@ -373,19 +394,16 @@ class BenchServer:
         self.tcu = CanNode("TCU", self.can)
         self.run, self.session, self.peer, self.last_seq, self.ticks, self.warmups = s, session, peer, 0, 0, 0
         self.row = np.zeros_like(s.row)
-        self._warm(s)
+        self._loop = _RunLoop(self, s, session, peer)
         self.log(f"bench-server: run '{sc.name}' ready for {peer[0]}:{peer[1]}, TCU on CAN {self.can}")
         return {"op": "ready", "n_reply": N_REPLY, "can": _bus(self.can)}
 
-    def _warm(self, s) -> None:
-        """Compile (or load) the step on scratch copies so that the first tick answers in time."""
-        b, ps = copy.deepcopy(s.buf), copy.deepcopy(s.ps)
-        bench_server_step(s.params.bench, ps, b, self.row.copy(), self.out_view.copy(), bi.N_MEASUREMENTS)
-
     def _drop(self):
+        if self._loop is not None:
+            self._loop.close()
         if self.tcu is not None:
             self.tcu.close()
-        self.run, self.tcu = None, None
+        self.run, self.tcu, self._loop = None, None, None
 
     def _end(self) -> dict:
         self.session = None
@@ -437,49 +455,99 @@ class BenchServer:
             return self._count_drop("stale")
         self.sock.sendto(self.mac.seal(reply), peer)
 
-    def _tick(self, peer, warm: bool) -> None:
-        if not self.mac.ok(self._tick_body, self._tick_tag):
-            return self._count_drop("bad_mac")
-        if not self._allowed(peer) or peer != self.peer:
-            return self._count_drop("wrong_peer")
-        _, session, seq, tick = HEADER.unpack_from(self.inb, 0)
-        if self.run is None or session != self.session or seq <= self.last_seq:
-            return self._count_drop("stale")  # an old run's tick, a tick replayed, or a tick of no run
-        self.last_seq = seq
-        if warm:  # answered like a tick, through the same path, but the plant does not move
-            self.warmups += 1
-            return self._reply(session, seq, tick, peer)
-        s = self.run
-        b = s.buf
-        b.setp[:] = self._setp_in
-        self.tcu.receive_into(b.tcu_rx)
-        bench_server_step(s.params.bench, s.ps, b, self.row, self.out_view, bi.N_MEASUREMENTS)
-        self.tcu.send_due(tick, b.tcu_tx)
-        self.ticks += 1
-        if self.drop_after_ticks is not None and self.ticks > self.drop_after_ticks:
-            return
-        self._reply(session, seq, tick, peer)
-
-    def _reply(self, session: int, seq: int, tick: int, peer) -> None:
-        HEADER.pack_into(self.out, 0, MEAS_MAGIC, session, seq, tick)
-        self.out[REPLY_SIZE - TAG_BYTES:] = self.mac.tag(self._out_body)
-        self.sock.sendto(self.out, peer)
+    def _stray_tick(self) -> None:
+        """A tick or warm-up with no run to take it (a run's own go through the compiled loop): dropped."""
+        self._count_drop("stale" if self.mac.ok(self._tick_body, self._tick_tag) else "bad_mac")
 
     def serve_forever(self) -> None:
         self.log(f"bench-server: listening on udp {self.address[0]}:{self.address[1]}")
         while True:
-            # the link watchdog arms with the first tick: between init and start the worker may wait
-            self.sock.settimeout(self.link_timeout_s if self.run is not None and self.ticks > 0 else None)
-            try:
+            if self._loop is not None:   # a run: its ticks in compiled code, anything else comes back here
+                got = self._loop.serve()
+                if got is None:
+                    self.log("bench-server: link lost during a run: drives to their safe state, run dropped")
+                    self._drop()
+                    continue
+                n, peer = got
+            else:
+                self.sock.settimeout(None)
                 n, peer = self.sock.recvfrom_into(self.inb)
-            except TimeoutError:
-                self.log("bench-server: link lost during a run: drives to their safe state, run dropped")
-                self._drop()
-                continue
             if n == TICK_SIZE and self.inb[:4] in (SETP_MAGIC, WARMUP_MAGIC):
-                self._tick(peer, warm=self.inb[:4] == WARMUP_MAGIC)
+                self._stray_tick()
             else:
                 self._control(bytes(self.inb[:n]), peer)
+
+
+class _RunLoop:
+    """One run's compiled tick loop (worker/bench_serve.py) and the thread that serves the TCU's CAN node beside it
+    (python-can: the ECU's frames handed in, the TCU's replayed from the loop's ring)."""
+
+    def __init__(self, server: BenchServer, s, session: int, peer):
+        from rt_worker.worker import bench_serve, handover, paced, wire
+
+        self.server, self.s, self._bs = server, s, bench_serve
+        self.sv = bench_serve.make_sv(server.sock.fileno(), server.link_timeout_s, server.drop_after_ticks)
+        b = s.buf
+        self.rx = handover.make(b.tcu_rx)
+        self.tx_ring = np.zeros((bench_serve.TX_RING, 1 + len(b.tcu_tx)))
+        self.args = [s.params.bench, s.ps, b, server.row, np.zeros(bi.N_SETPOINTS), np.zeros(N_REPLY), self.sv,
+                     np.array([session], dtype=np.uint64), bench_serve.sockaddr(*peer),
+                     np.zeros(bench_serve.ADDR_BYTES, dtype=np.uint8), wire.mac_state(server.key),
+                     wire.make_scratch(), np.frombuffer(server.inb, dtype=np.uint8),
+                     np.zeros(REPLY_SIZE, dtype=np.uint8), *self.rx, self.tx_ring, np.zeros(2, dtype=np.int64)]
+        self._warm()
+        self.sent_ticks = 0
+        self._stop = threading.Event()
+        self._can = threading.Thread(target=self._serve_can, name="til-bench-can", daemon=True)
+        self._can.start()
+        self._paced = paced
+
+    def _warm(self) -> None:
+        """Compile (or load) the loop on scratch copies, so the first tick answers in time (no socket: it quits)."""
+        bs = self._bs
+        args = [copy.deepcopy(a) for a in self.args]
+        args[6][bs.V_FD], args[6][bs.V_QUIT] = -1, 1
+        bs.serve_ticks(*args)
+
+    def serve(self):
+        """Serve ticks (GIL released) until a datagram for Python: (n, sender); None: the link was lost."""
+        bs, sv, srv = self._bs, self.sv, self.server
+        sv[bs.V_LAST_SEQ], sv[bs.V_TICKS], sv[bs.V_WARMUPS] = srv.last_seq, srv.ticks, srv.warmups
+        for k, name in enumerate(bs.DROPS):
+            sv[bs.V_BAD_MAC + k] = srv.dropped[name]
+        srv.sock.setblocking(True)
+        srv.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO,
+                            struct.pack("ll", 0, int(bs.RECV_WAIT_S * 1e6)))
+        try:
+            bs.serve_ticks(*self.args)
+        finally:
+            srv.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, struct.pack("ll", 0, 0))
+            srv.last_seq, srv.ticks, srv.warmups = int(sv[bs.V_LAST_SEQ]), int(sv[bs.V_TICKS]), int(sv[bs.V_WARMUPS])
+            for k, name in enumerate(bs.DROPS):
+                srv.dropped[name] = int(sv[bs.V_BAD_MAC + k])
+        if sv[bs.V_EXIT] == bs.E_LINK_LOST:
+            return None
+        return int(sv[bs.V_N]), bs.address_of(self.args[9])
+
+    def _serve_can(self) -> None:
+        from rt_worker.worker import handover
+
+        tcu, sv, ring = self.server.tcu, self.sv, self.tx_ring
+        rx = self.s.buf.tcu_rx.copy()
+        done = 0
+        while not self._stop.wait(0.0005):
+            if tcu.receive_into(rx):
+                handover.publish(*self.rx, rx)
+            n = int(sv[self._bs.V_TICKS])
+            done = max(done, n - len(ring))   # lapped: those frames' time has passed
+            while done < n:
+                r = ring[done % len(ring)]
+                tcu.send_due(int(r[0]), r[1:])
+                done += 1
+
+    def close(self) -> None:
+        self._stop.set()
+        self._can.join()
 
 
 def main(address, key_file, can: BusConfig, peer=None, drop_after_ticks: int | None = None,

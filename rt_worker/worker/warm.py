@@ -11,7 +11,7 @@ Entry points (each runs the product's own set-up code, on scratch state, nothing
 - sim: `sim.Simulation` (its start pre-roll runs `sim.run_ticks`, the whole inlined step) and its summary,
   for the FTP-75 scenario and for a pedal profile (calibration's warm-up scenario);
 - worker: `WorkerRun._warm` on the realtime clock (the compiled real-time loop, the tick halves, the safe stop);
-- bench server: `BenchServer._warm` (`bench_server_step`, the UDP bench's tick).
+- bench server: its compiled tick loop (worker/bench_serve.py `serve_ticks`), as an init sets it up.
 """
 
 from __future__ import annotations
@@ -52,20 +52,20 @@ def _worker() -> None:
 
 
 def _bench_server() -> None:
-    import numpy as np
-
     from rt_worker import scenario, sim
     from rt_worker.worker import udp_bench
     from rt_worker.worker.bench_auth import KEY_BYTES
     from rt_worker.worker.can_bus import BusConfig
 
-    # an ephemeral port and a throw-away key: the server object is only the holder of _warm's buffers
+    # an ephemeral port and a throw-away key: the run loop is set up (and compiled) as an init would, then dropped
     server = udp_bench.BenchServer(("127.0.0.1", 0), os.urandom(KEY_BYTES), BusConfig("udp_multicast"))
     try:
         s = sim.Simulation(scenario.load(SCENARIO), duration_s=1.0)
-        server.row = np.zeros_like(s.row)
-        server._warm(s)
+        server.tcu = udp_bench.CanNode("TCU", server.can)
+        server.row = s.row.copy()
+        server._loop = udp_bench._RunLoop(server, s, 0, ("127.0.0.1", 1))
     finally:
+        server._drop()
         server.sock.close()
 
 
@@ -83,16 +83,16 @@ def _worker_dispatchers() -> list:
 
 
 def _bench_server_dispatchers() -> list:
-    from rt_worker.worker import ticks
+    from rt_worker.worker import bench_serve
 
-    return [ticks.bench_server_step]
+    return [bench_serve.serve_ticks]
 
 
 ENTRY_POINTS = (
     EntryPoint("sim", "til sim, batch runs, calibration (sim.run_ticks)", _sim, _sim_dispatchers),
     EntryPoint("worker", "the real-time worker's loop and ticks (worker/paced.py, ticks.py)", _worker,
                _worker_dispatchers),
-    EntryPoint("bench-server", "the UDP bench server's tick (bench_server_step)", _bench_server,
+    EntryPoint("bench-server", "the UDP bench server's tick loop (worker/bench_serve.py)", _bench_server,
                _bench_server_dispatchers),
 )
 

@@ -381,3 +381,63 @@ def udp_recv(fd, buf):
     nothing there)."""
     r = _recv(np.int32(fd), buf.ctypes.data, np.int64(buf.shape[0]), np.int32(MSG_DONTWAIT | MSG_TRUNC))
     return r if r >= 0 else -np.int64(_errno())
+
+
+# --- the bench side's unconnected socket: recvfrom / sendto --------------------------------------------------------
+# ssize_t recvfrom(int, void *, size_t, int, struct sockaddr *, socklen_t *) and
+# ssize_t sendto(int, const void *, size_t, int, const struct sockaddr *, socklen_t). `addr` is a uint8 array: the
+# sockaddr_in in bytes 0..15, its socklen_t in 16..19 (worker/bench_serve.py makes and reads it).
+SOCKADDR_BYTES = 16
+
+
+def _addr_io_codegen(name, last_is_pointer):
+    def codegen(context, builder, signature, args):
+        i8p = ir.IntType(8).as_pointer()
+        last = ir.IntType(32).as_pointer() if last_is_pointer else ir.IntType(32)
+        fnty = ir.FunctionType(ir.IntType(64), [ir.IntType(32), i8p, ir.IntType(64), ir.IntType(32), i8p, last])
+        fn = cgutils.get_or_insert_function(builder.module, fnty, name)
+        tail = builder.inttoptr(args[5], last) if last_is_pointer else args[5]
+        return builder.call(fn, [args[0], builder.inttoptr(args[1], i8p), args[2], args[3],
+                                 builder.inttoptr(args[4], i8p), tail])
+    return codegen
+
+
+@intrinsic
+def _recvfrom(typingctx, fd, ptr, n, flags, addr, addrlen_ptr):
+    sig = types.int64(types.int32, types.intp, types.int64, types.int32, types.intp, types.intp)
+    return sig, _addr_io_codegen("recvfrom", True)
+
+
+@intrinsic
+def _sendto(typingctx, fd, ptr, n, flags, addr, addrlen):
+    sig = types.int64(types.int32, types.intp, types.int64, types.int32, types.intp, types.int32)
+    return sig, _addr_io_codegen("sendto", False)
+
+
+@njit(**_JIT)
+def udp_recvfrom(fd, buf, addr):
+    """recvfrom() one datagram into buf, its sender into addr. It blocks as the socket does (the bench server sets
+    SO_RCVTIMEO, so it wakes to look at its watchdog: it does not spin). Returns the length (more than len(buf):
+    truncated, MSG_TRUNC) or -errno (-EAGAIN: the receive timeout passed with nothing)."""
+    addr[16] = SOCKADDR_BYTES
+    addr[17] = addr[18] = addr[19] = 0
+    r = _recvfrom(np.int32(fd), buf.ctypes.data, np.int64(buf.shape[0]), np.int32(MSG_TRUNC), addr.ctypes.data,
+                  addr.ctypes.data + SOCKADDR_BYTES)
+    return r if r >= 0 else -np.int64(_errno())
+
+
+@njit(**_JIT)
+def udp_sendto(fd, buf, n, addr):
+    """sendto() buf[:n] to the sockaddr in addr, never blocking. Returns the bytes sent or -errno."""
+    if n < 0 or n > buf.shape[0]:
+        return -22
+    r = _sendto(np.int32(fd), buf.ctypes.data, np.int64(n), np.int32(MSG_DONTWAIT), addr.ctypes.data,
+                np.int32(SOCKADDR_BYTES))
+    return r if r >= 0 else -np.int64(_errno())
+
+
+@njit(**_JIT)
+def is_request(buf):
+    """The first 4 bytes are a tick's or a warm-up's magic (anything else goes to the server's Python side)."""
+    magic = _get(buf, 0, 4)
+    return magic == _M_SETP or magic == _M_WARM

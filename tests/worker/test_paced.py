@@ -10,7 +10,7 @@ import pytest
 from rt_worker import safety, scenario, sim
 from rt_worker.model import side
 from rt_worker.signals import CH
-from rt_worker.worker import paced
+from rt_worker.worker import handover, paced
 from rt_worker.worker.ipc import MemoryPublisher
 from rt_worker.worker.runner import WorkerRun
 
@@ -128,7 +128,7 @@ def test_the_loop_releases_the_gil_while_it_runs():
                         s.can_t, s.buf, s.decim, s.trace, s.row, np.zeros((100, s.row.shape[0])),
                         np.zeros((100, n_can)), ctl, np.zeros((paced.N_CMDS, 3)), run.lateness.counters(),
                         np.zeros_like(run.lateness.bins), np.zeros_like(run.lateness.work_bins),
-                        np.zeros(2, dtype=np.int64), 250_000)
+                        np.zeros(2, dtype=np.int64), 250_000, *paced.make_link(), *handover.make(s.buf.ecu_rx))
         wall = time.perf_counter() - t0
         run.close()
     finally:

@@ -69,6 +69,45 @@ def test_udp_bench_gives_the_in_process_trace_within_tolerance(can_bus, tmp_path
     assert np.mean(got["gear"] == ref["gear"]) > 0.98
 
 
+def test_udp_bench_on_the_realtime_clock_runs_in_the_compiled_loop_with_the_tcu_over_can(can_bus, tmp_path):
+    # both loops compiled (worker/paced.py with worker/wire.py; worker/bench_serve.py): the exchange, and the remote
+    # TCU's frames handed into the loop (a shift with its torque cut needs the TCU's request to reach the model)
+    port, key = _port(), tmp_path / "bench.key"
+    server = _bench_server(port, can_bus, key)
+    try:   # a 50 ms deadline: this test is about the path, not the machine (til worker-bench measures that)
+        run, summary = _udp_run(port, can_bus, key, 10.0, clock="realtime", udp_timeout_s=0.05)
+    finally:
+        server.kill()
+    assert run._paced and summary["timing"]["ticks"] >= 40000   # the compiled loop's own lateness counters
+    ref = sim.simulate(scenario.load(SCENARIO), duration_s=10.0).trace
+    got = as_records(run.s.trace[: ref.size])
+    link = summary["bench_link"]
+    assert summary["state"] == "finished" and link["lost"] == 0 and link["received"] == link["sent"]
+    assert run.bench_report["ticks"] == link["sent"] and run.bench_report["dropped"] == {
+        "bad_mac": 0, "wrong_peer": 0, "stale": 0}
+    assert summary["can"]["ecu"]["received"] > 500 and summary["can"]["tcu"]["received"] > 500
+    assert summary["shifts"] >= 1 and np.any(got["torque_cut_nm"] > 0.0)
+    assert np.sqrt(np.mean((got["vehicle_speed_kmh"] - ref["vehicle_speed_kmh"]) ** 2)) < 0.2
+    assert np.sqrt(np.mean((got["engine_speed_rpm"] - ref["engine_speed_rpm"]) ** 2)) < 20.0
+    assert np.mean(got["gear"] == ref["gear"]) > 0.98
+
+
+def test_a_bench_server_that_stops_answering_faults_the_realtime_run_within_n_ticks(can_bus, tmp_path):
+    port, key = _port(), tmp_path / "bench.key"
+    server = _bench_server(port, can_bus, key, "--drop-after-ticks", "4000")
+    try:
+        run, summary = _udp_run(port, can_bus, key, 5.0, clock="realtime", max_lost=8, udp_timeout_s=0.05)
+    finally:
+        server.kill()
+    stop = next(e for e in summary["events"] if e["to"] == "stopping")
+    assert run._paced and summary["state"] == "faulted" and "lost in a row" in summary["events"][-1]["reason"]
+    assert summary["bench_link"]["last_ok_tick"] == 3999
+    assert stop["sim_time_s"] <= (4000 + 8 + 1) * sim.DT      # detected within N = 8 ticks, in the compiled loop
+    tr = as_records(run.s.trace[: run.s.rows])
+    assert tr["input_torque_setpoint_nm"][-1] == 0.0          # the safe stop's ramps ran to their end
+    assert "rest not measured" in summary["events"][-1]["reason"]
+
+
 def test_bench_server_that_stops_answering_is_a_fault_within_n_ticks(can_bus, tmp_path):
     port, key = _port(), tmp_path / "bench.key"
     server = _bench_server(port, can_bus, key, "--drop-after-ticks", "4000")
