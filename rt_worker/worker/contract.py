@@ -151,21 +151,24 @@ class Start(Command):
     reply: ClassVar[type[Reply]] = StateReply
 
 
-class Stop(Command):
-    cmd: ClassVar[str] = "stop"
-    reply: ClassVar[type[Reply]] = StopReply
+class _StopCommand(Command):
+    """A stop of either kind: why, and who asked (the backend audits it)."""
+
     reason: str = "operator"
     user: str | None = None
 
 
-class Estop(Command):
+class Stop(_StopCommand):
+    cmd: ClassVar[str] = "stop"
+    reply: ClassVar[type[Reply]] = StopReply
+
+
+class Estop(_StopCommand):
     """Effective in every state: a running run makes its fast stop, a loaded one is unloaded, a start in
     the same batch is cancelled; and it latches: load and start are refused until `reset`."""
 
     cmd: ClassVar[str] = "estop"
     reply: ClassVar[type[Reply]] = EstopReply
-    reason: str = "operator"
-    user: str | None = None
 
 
 class Reset(Command):
