@@ -158,7 +158,8 @@ def test_a_plain_socket_bench_written_from_the_page_drives_a_run(plain):
 def test_a_cold_bench_is_no_fault(plain, monkeypatch):
     """Up only after the worker's first hellos, then its first replies far past the reply timeout: with three
     lost in a row a fault, these six late ones would fault the run if they were ticks; the warm-up takes them."""
-    bench = plain("--cold-replies", "6", "--cold-delay-s", "0.15", start=False)
+    # (a 200 ms reply deadline, the cold replies 500 ms late: a loaded test host stalls a Python bench for 50 ms)
+    bench = plain("--cold-replies", "6", "--cold-delay-s", "0.5", start=False)
     starters = []
     hello = udp_bench.UdpBench._hello
 
@@ -169,7 +170,7 @@ def test_a_cold_bench_is_no_fault(plain, monkeypatch):
 
     monkeypatch.setattr(udp_bench.UdpBench, "_hello", start_the_bench_after_the_first_hello)
     try:
-        run, summary = bench.run(udp_timeout_s=0.05, max_lost=3)
+        run, summary = bench.run(udp_timeout_s=0.2, max_lost=3)
     finally:
         for s in starters:
             s.join()
