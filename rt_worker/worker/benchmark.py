@@ -4,10 +4,11 @@ in-process and the UDP bench, against a baseline measured in the same run.
 - baseline / baseline_after: the compiled loop's own pacing (worker/paced.py) on the same pinned core with no
   work at all, before and after the runs: what the VM itself does to a spinning thread (its stalls are not the
   worker's).
-- inprocess / udp: `WorkerRun` on the realtime clock, FTP-75 for `duration_s`, trace blocks published over
-  ZeroMQ to a draining consumer process, CAN frames on `virtual` (in-process) or `udp_multicast` (UDP
-  bench, TCU node in the bench process). The UDP run tolerates up to max_lost replies in a row so that a
-  VM stall shows up as lost replies in the figures instead of ending the run.
+- inprocess / udp: `WorkerRun` on the realtime clock (both in the compiled loop, worker/paced.py), FTP-75 for
+  `duration_s`, trace blocks published over ZeroMQ to a draining consumer process, CAN frames on `virtual`
+  (in-process) or `udp_multicast` (UDP bench, TCU node in the bench process, which runs on the cores other
+  than the loop's). The UDP run tolerates up to max_lost replies in a row (default 4000) so that a VM stall
+  shows up as lost replies in the figures instead of ending the run; `--max-lost 8` is the product's rule.
 - machine: CPU steal time (from /proc/stat) and load average over each part, so a reader can tell a noisy
   host from a slow loop.
 """
@@ -90,6 +91,9 @@ def realtime_run(bench: str, duration_s: float, max_lost: int) -> dict:
                     break
             else:
                 raise RuntimeError("til bench-server did not start")
+            cores = os.sched_getaffinity(0)
+            if len(cores) > 1:   # the bench server on the other core(s): the loop pins itself to the last one
+                os.sched_setaffinity(server.pid, cores - {max(cores)})
             kw = {"can": BusConfig("udp_multicast", None, {"port": can_port}),
                   "bench_address": ("127.0.0.1", port), "max_lost": max_lost}
         run = WorkerRun(scenario.load("ftp75"), "realtime", bench, duration_s, publisher=pub, **kw)
@@ -121,5 +125,5 @@ def run_benchmark(duration_s: float = 60.0, baseline_s: float = 20.0, max_lost: 
     log(f"baseline after: {baseline_s:.0f} s")
     out["baseline_after"] = _machine_part(lambda: baseline(baseline_s))
     out["machine"] = machine_info()
-    out["command"] = f"til worker-bench --duration {duration_s:g} --baseline {baseline_s:g}"
+    out["command"] = f"til worker-bench --duration {duration_s:g} --baseline {baseline_s:g} --max-lost {max_lost}"
     return out
