@@ -30,7 +30,7 @@ S_CAP = 2       # capacity now [N m], lagging the demand
 N_STATE = 3
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, _nrt=False)
 def torque(p, x, w, cap_nm, dt):
     """Brake torque opposing wheel speed w [rad/s] at demanded capacity cap_nm; advances the pressure and
     stick states. The capacity follows the demand through the hydraulics' first-order lag: a brake torque

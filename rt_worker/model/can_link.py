@@ -128,7 +128,7 @@ def load_can_link(
     return build(ECU_TX, ecu_msgs), build(TCU_TX, tcu_msgs)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, _nrt=False)
 def quantize(value, factor, offset, minimum, maximum):
     """What a receiver decodes after cantools encodes `value` (scaling=True, decode_choices=False).
 
@@ -144,7 +144,7 @@ def quantize(value, factor, offset, minimum, maximum):
     return raw * factor + offset
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, _nrt=False)
 def can_link_step(tick, tx, rx, factor, offset, minimum, maximum, sig_msg, msg_period, msg_phase):
     """Deliver every frame due on `tick`: rx[i] = quantize(tx[i]) for its signals; rx holds otherwise.
 
@@ -162,7 +162,7 @@ def can_link_step(tick, tx, rx, factor, offset, minimum, maximum, sig_msg, msg_p
     return sent
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, _nrt=False)
 def can_link_step_spec(tick, tx, rx, spec):
     """can_link_step taking the CanLinkSpec itself: numba cannot star-unpack a NamedTuple inside njit code."""
     return can_link_step(

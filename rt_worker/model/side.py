@@ -112,14 +112,14 @@ def _misc() -> np.ndarray:
     return m
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, _nrt=False)
 def schedule_value(xs, ys, at, default):
     if xs.shape[0] == 0:
         return default
     return interp(at, xs, ys)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, _nrt=False)
 def step_value(xs, ys, at, default):
     """Piecewise-constant profile (selector): the last value at or before `at`."""
     v = default
@@ -149,7 +149,7 @@ def initial_state(mp, ms, prog, v0, w_engine, gear):
     vehicle.initial_state(mp.vehicle, ms.body, ms.wheels, ms.brakes, v0)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, _nrt=False)
 def finite(ms):
     """Every state the model carries from tick to tick is finite (misc's NaN slots mean "no override" and
     O_VREF is NaN without a cycle: both left out)."""
@@ -161,7 +161,7 @@ def finite(ms):
     return ok
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, _nrt=False)
 def step(mp, ms, prog, t, meas, rx, setp, tx, dt, stop_mps2):
     """One tick of the model side. stop_mps2 > 0: a safe stop runs (safety.py), and the model side follows
     it: pedal 0, the brake takes the car to rest at that deceleration, the ECU asks for no shift, and the

@@ -62,7 +62,7 @@ def make_sv(fd: int, link_timeout_s: float, drop_after: int | None) -> np.ndarra
     return sv
 
 
-@njit(nogil=True, cache=True, inline="always")
+@njit(nogil=True, cache=True, _nrt=False)
 def _from_peer(addr, peer):
     for i in range(_PEER_BYTES):
         if addr[i] != peer[i]:
@@ -111,7 +111,7 @@ def serve_ticks(bp, ps, b, row, setp_in, vals, sv, session, peer, addr, mac, scr
             handover.take(rx_seq, rx, b.tcu_rx)
             for i in range(setp_in.shape[0]):
                 b.setp[i] = setp_in[i]
-            ticks.bench_tick(bp, ps, b, row)   # (called, not inlined: the plant compiles once, for both)
+            ticks.bench_tick(bp, ps, b, row)   # (typed once; LLVM inlines it, rt_worker/jit.py)
             for i in range(n_meas):
                 vals[i] = b.meas[i]
             for k in range(chans.shape[0]):

@@ -28,7 +28,7 @@ def publish(seq: np.ndarray, slots: np.ndarray, values) -> None:
     seq[SEQ] += 1
 
 
-@njit(nogil=True, cache=True, inline="always")
+@njit(nogil=True, cache=True, _nrt=False)
 def take(seq, slots, dst):
     """Compiled side: copy the latest whole set into dst if there is a new one; True if it did."""
     n = seq[SEQ]

@@ -23,8 +23,8 @@ def tick_model(mp, ms, prog, sp, st, tick, b):
 @njit(**sim.NO_NRT)
 def bench_tick(bp, ps, b, row):
     """The simulated bench's tick: plant step and its trace channels. The in-process bench adapter calls it
-    (worker/inprocess_bench.py), the bench server's loop calls it (worker/bench_serve.py: not inlined, so the plant
-    compiles once)."""
+    (worker/inprocess_bench.py), the bench server's loop calls it (worker/bench_serve.py; LLVM inlines it there,
+    rt_worker/jit.py)."""
     plant.step(bp, ps, b.setp, b.tcu_rx, b.meas, b.tcu_tx, sim.DT)
     sim.record_bench(row, ps)
 

@@ -99,7 +99,7 @@ def _rotr32(typingctx, x, n):
     return types.uint64(types.uint64, types.uint64), codegen
 
 
-@njit(inline="always", **_JIT)
+@njit(**_JIT)
 def _rotr(x, n):
     return _rotr32(x, np.uint64(n))
 
@@ -176,7 +176,7 @@ def _hmac(state, buf, n, scratch):
     _compress(scratch, _H, scratch)
 
 
-@njit(inline="always", **_JIT)
+@njit(**_JIT)
 def _tag_byte(scratch, i):
     return (np.uint64(scratch[_H + i // 4]) >> np.uint64(24 - 8 * (i % 4))) & _FF
 
@@ -244,14 +244,14 @@ def _bits_f64(typingctx, u):
     return types.float64(types.uint64), codegen
 
 
-@njit(inline="always", **_JIT)
+@njit(**_JIT)
 def _put(buf, off, v, nbytes):
     """Little-endian store of the low nbytes of v (uint64); LLVM merges the byte stores."""
     for i in range(nbytes):
         buf[off + i] = (v >> np.uint64(8 * i)) & _FF
 
 
-@njit(inline="always", **_JIT)
+@njit(**_JIT)
 def _get(buf, off, nbytes):
     v = _Z
     for i in range(nbytes):

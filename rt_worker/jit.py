@@ -1,0 +1,59 @@
+"""LLVM-level inlining of the package's numba helpers (issue 14, compile time).
+
+The tick's ~100 helpers used to be `@njit(inline="always")`: numba inlined their IR into every entry point, so
+each entry point (sim.run_ticks, worker/paced.py run_paced, worker/ticks.py, bench_serve) re-typed and re-lowered
+the whole model as one giant function: 92 % of a 338 s cold compile was numba's front end. Called instead
+(no `inline`), each helper is typed and lowered once, but LLVM's cost model leaves the big callees as calls that
+take the parameter namedtuples flattened, and the tick ran ~1.8x slower.
+
+So the helpers are plain `@njit(cache=True, _nrt=False)` functions and this module makes LLVM inline them: numba
+links a callee's library into its caller's final module through `CPUCodeLibrary._get_module_for_linking` (a
+clone of the callee's final module whose exported functions are made `linkonce_odr`), and the caller's module
+then runs LLVM's module passes, inliner included. The wrapper below gives every function of that linking module
+that is defined there, `linkonce_odr`, and one of this package's (its mangled name contains `rt_worker`) the
+`alwaysinline` attribute, so the inliner inlines it whatever its size: the entry point's machine code is the
+same straight-line tick as with numba-level inlining, and the status-code checks of numba's calling
+convention around each call fold away where the callee cannot raise.
+
+Relies on numba internals (checked against numba 0.68.1 / llvmlite 0.50.0):
+- `numba.core.codegen.CPUCodeLibrary._get_module_for_linking` exists, returns the module that `finalize` links
+  into the caller, and caches it in `_shared_module` (so the attribute is set once per library);
+- that shared module is what the on-disk cache serialises beside the object code (`serialize_using_object_code`)
+  and what a library loaded from the cache links from, so a cached helper keeps its attribute;
+- numba's mangled names contain the module path (`_ZN9rt_worker...`).
+tests/test_tick_runtime.py checks the result: the entry points' final LLVM calls no other rt_worker function and
+no NRT function.
+
+Imported by rt_worker/__init__.py, before any of the package's numba code compiles.
+"""
+
+from __future__ import annotations
+
+import llvmlite.binding as ll
+from numba.core import codegen
+
+MARK = "rt_worker"   # in numba's mangled name of every function compiled from this package
+_ATTR = "alwaysinline"
+
+
+def _mark_inline(mod) -> None:
+    for fn in mod.functions:
+        if fn.is_declaration or fn.linkage != ll.Linkage.linkonce_odr or MARK not in fn.name:
+            continue
+        if _ATTR not in " ".join(str(a) for a in fn.attributes):
+            fn.add_function_attribute(_ATTR)
+
+
+def install() -> None:
+    lib = codegen.CPUCodeLibrary
+    orig = lib._get_module_for_linking
+    if getattr(orig, "_til_inline", False):
+        return
+
+    def _get_module_for_linking(self):
+        mod = orig(self)
+        _mark_inline(mod)
+        return mod
+
+    _get_module_for_linking._til_inline = True
+    lib._get_module_for_linking = _get_module_for_linking
