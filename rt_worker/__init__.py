@@ -46,8 +46,3 @@ if "NUMBA_CACHE_DIR" not in os.environ:
             sys.modules["numba"].config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]
     except AttributeError:
         pass
-
-# the helpers are inlined by LLVM, not by numba (rt_worker/jit.py): before any of the package's numba code compiles
-from rt_worker import jit as _jit  # noqa: E402
-
-_jit.install()

@@ -6,7 +6,8 @@ the whole model as one giant function: 92 % of a 338 s cold compile was numba's 
 (no `inline`), each helper is typed and lowered once, but LLVM's cost model leaves the big callees as calls that
 take the parameter namedtuples flattened, and the tick ran ~1.8x slower.
 
-So the helpers are plain `@njit(cache=True, _nrt=False)` functions and this module makes LLVM inline them: numba
+So the helpers are `@helper` functions (below: `njit(cache=True, _nrt=False)`, no wrappers) and this module makes
+LLVM inline them: numba
 links a callee's library into its caller's final module through `CPUCodeLibrary._get_module_for_linking` (a
 clone of the callee's final module whose exported functions are made `linkonce_odr`), and the caller's module
 then runs LLVM's module passes, inliner included. The wrapper below gives every function of that linking module
@@ -20,17 +21,25 @@ Relies on numba internals (checked against numba 0.68.1 / llvmlite 0.50.0):
   into the caller, and caches it in `_shared_module` (so the attribute is set once per library);
 - that shared module is what the on-disk cache serialises beside the object code (`serialize_using_object_code`)
   and what a library loaded from the cache links from, so a cached helper keeps its attribute;
-- numba's mangled names contain the module path (`_ZN9rt_worker...`).
+- numba's mangled names contain the module path (`_ZN9rt_worker...`);
+- `Helper`: a CPUDispatcher subclass (its instances' class is swapped after `njit`) whose Python-level `__call__`
+  takes over from the C dispatcher's, and `no_cpython_wrapper` / `no_cfunc_wrapper` flags (as numba's own
+  `@overload` uses): such an overload's entry point is null, a call from Python would crash, hence the twin.
 tests/test_tick_runtime.py checks the result: the entry points' final LLVM calls no other rt_worker function and
 no NRT function.
 
-Imported by rt_worker/__init__.py, before any of the package's numba code compiles.
+Installed when this module is imported: every module with a helper imports `helper` from here, so before any of
+the package's numba code compiles (and not by `import rt_worker`: the contract module stays numba-free).
 """
 
 from __future__ import annotations
 
+import types
+
 import llvmlite.binding as ll
+from numba import njit
 from numba.core import codegen
+from numba.core.registry import CPUDispatcher
 
 MARK = "rt_worker"   # in numba's mangled name of every function compiled from this package
 _ATTR = "alwaysinline"
@@ -57,3 +66,43 @@ def install() -> None:
 
     _get_module_for_linking._til_inline = True
     lib._get_module_for_linking = _get_module_for_linking
+
+
+# A helper is only ever called from compiled code, so it needs neither of numba's wrappers: the CPython wrapper (it
+# unboxes every namedtuple parameter, ~8 s of a cold compile over the ~100 helpers, its LLVM as much again) nor
+# the cfunc one. _nrt=False as the tick (sim.NO_NRT). nogil only concerns the CPython wrapper (a twin's).
+HELPER = {"cache": True, "_nrt": False, "no_cfunc_wrapper": True, "no_cpython_wrapper": True}
+
+
+class Helper(CPUDispatcher):
+    """A dispatcher compiled without the CPython wrapper (numba would call a null entry point from Python: a
+    segfault). A call from Python goes to a twin instead: the same function under another name (qualname + `.py`,
+    so its own cache files and symbols), compiled with the wrapper the first time Python calls it (parameter
+    validation, tests). Compiled code calls the helper itself."""
+
+    def __call__(self, *args, **kwargs):
+        twin = self.__dict__.get("_til_twin")
+        if twin is None:
+            twin = self._til_twin = _python_twin(self)
+        return twin(*args, **kwargs)
+
+
+def _python_twin(d):
+    f = d.py_func
+    g = types.FunctionType(f.__code__, f.__globals__, f.__name__, f.__defaults__, f.__closure__)
+    g.__qualname__ = f.__qualname__ + ".py"
+    g.__module__, g.__doc__, g.__kwdefaults__ = f.__module__, f.__doc__, f.__kwdefaults__
+    opts = {k: v for k, v in d.targetoptions.items() if k not in ("nopython", "no_cpython_wrapper", "no_cfunc_wrapper")}
+    return njit(cache=True, **opts)(g)
+
+
+def helper(fn=None, **options):
+    """`@helper` / `@helper(nogil=True)`: a function the tick calls (typed once, inlined by LLVM: module doc)."""
+    def deco(f):
+        d = njit(**{**HELPER, **options})(f)
+        d.__class__ = Helper
+        return d
+    return deco(fn) if fn is not None else deco
+
+
+install()

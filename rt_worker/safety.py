@@ -25,10 +25,10 @@ from typing import Literal, NamedTuple
 
 import numpy as np
 import yaml
-from numba import njit
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from rt_worker.bench import interface as bi
+from rt_worker.jit import helper
 from rt_worker.params import MAPS_DIR
 from rt_worker.signals import NAMES
 
@@ -205,12 +205,12 @@ def make_state(n_limits: int) -> SafetyState:
                        np.zeros(n_limits, dtype=np.int64), np.zeros(n_limits))
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def _fast(reason):
     return reason == R_ESTOP or reason == R_SHUTDOWN or reason == R_FAULT or reason == R_NONFINITE
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def begin(st, reason):
     """Start a safe stop (the first reason wins; a fast reason upgrades a controlled stop)."""
     s = st.s
@@ -222,7 +222,7 @@ def begin(st, reason):
         s[S_REASON] = reason
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def model_decel_mps2(sp, st):
     """The deceleration the model side brakes its car at: 0 while no stop runs."""
     s = st.s
@@ -231,7 +231,7 @@ def model_decel_mps2(sp, st):
     return sp.estop_decel_mps2 if _fast(s[S_REASON]) else sp.stop_decel_mps2
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def all_finite(a):
     for i in range(a.shape[0]):
         if not np.isfinite(a[i]):
@@ -239,14 +239,14 @@ def all_finite(a):
     return True
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def guard(st, ok):
     """A non-finite value anywhere in the tick (ok False): the fast stop `nonfinite`."""
     if not ok:
         begin(st, R_NONFINITE)
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def check(sp, st, row, tick):
     """Count each limit's ticks outside its band; trip (latched) after hold_ticks. Alarm and shutdown start
     the safe stop. Each trip adds to S_NEW_TRIPS and keeps its tick and value, so a batch block of many ticks
@@ -271,7 +271,7 @@ def check(sp, st, row, tick):
             st.count[k] = 0
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def _toward_zero(v, step):
     if v > step:
         return v - step
@@ -280,7 +280,7 @@ def _toward_zero(v, step):
     return 0.0
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def _follow(w, target, step):
     """The stop's dyno speed: toward the model's wheel speed `target`, but never away from zero, never past
     it and never by more than `step` (the deceleration bound)."""
@@ -293,14 +293,14 @@ def _follow(w, target, step):
     return 0.0
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def _start_speed(measured, sent):
     if np.isfinite(measured):
         return measured
     return sent if np.isfinite(sent) else 0.0
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def override(sp, st, setp, meas, dt):
     """While a safe stop runs: replace the model's setpoints with the stop's (the model's wheel speeds stay in
     setp as the targets the dynos follow)."""
@@ -324,7 +324,7 @@ def override(sp, st, setp, meas, dt):
     setp[bi.SP_OUT_SPEED_R] = s[S_SPEED_R]
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def _bound_speed(sp, w, sent, measured, dt):
     if not np.isfinite(sent):  # the first tick: the drive is at its measured speed
         sent = measured if np.isfinite(measured) else 0.0
@@ -335,7 +335,7 @@ def _bound_speed(sp, w, sent, measured, dt):
     return min(max(w, sp.speed_lo_rad_s), sp.speed_hi_rad_s)
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def bound(sp, st, setp, meas, dt):
     """The last word on every setpoint before it leaves for the bench: the output dyno speeds inside the
     setpoint range and the slew limit, anything else non-finite (a stop is already running then) to zero."""
@@ -347,7 +347,7 @@ def bound(sp, st, setp, meas, dt):
     zero_nonfinite(setp)
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def zero_nonfinite(a):
     """What leaves the tick is finite: a non-finite value (the guard has started the stop) becomes 0."""
     for j in range(a.shape[0]):
@@ -355,7 +355,7 @@ def zero_nonfinite(a):
             a[j] = 0.0
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def settle(sp, st, setp, meas):
     """During a stop, once the bench has answered: at rest is what the measurements say, for rest_ticks."""
     s = st.s
@@ -384,7 +384,7 @@ def longest_ramp_s(sp: SafetyParams) -> float:
     return max(-sp.speed_lo_rad_s, sp.speed_hi_rad_s) / sp.stop_decel_rad_s2
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def setpoints_at_rest(sp: SafetyParams, st: SafetyState, setp: np.ndarray) -> bool:
     """The stop's own setpoints at rest (all a worker can say once the bench link is lost); also in the
     compiled loop (worker/paced.py)."""

@@ -23,6 +23,7 @@ from rt_worker.analysis.shift_quality import shifts_detail
 from rt_worker.bench import gearbox as gb
 from rt_worker.bench import interface as bi
 from rt_worker.bench import plant, tcu
+from rt_worker.jit import helper
 from rt_worker.model import can_link, side, vehicle
 from rt_worker.model.can_link import ECU_TX, TCU_TX
 from rt_worker.params import MAPS_DIR
@@ -61,7 +62,7 @@ def make_buffers() -> Buffers:
                    np.zeros(len(ECU_TX)), np.zeros(len(TCU_TX)), np.zeros(len(TCU_TX)), acc)
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def record_model(row, t, ms, b):
     """The trace channels the model side knows (its own state, the measurements, the setpoints)."""
     o = ms.out
@@ -108,7 +109,7 @@ BENCH_CHANNELS = np.array([CH.input_torque_airgap_nm, CH.crank_angle_rad, CH.tur
                            CH.output_speed_rad_s], dtype=np.int64)
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def record_bench(row, ps):
     """The BENCH_CHANNELS of the trace row, from the simulated plant's state."""
     row[CH.input_torque_airgap_nm] = ps.x[plant.X_T_AIRGAP]
@@ -125,7 +126,7 @@ def record_bench(row, ps):
     row[CH.output_speed_rad_s] = ps.q[gb.Q_C]
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def accumulate(acc, row, dt):
     acc[A_MAX_SLIP_L] = max(acc[A_MAX_SLIP_L], abs(row[CH.wheel_slip_left]))
     acc[A_MAX_SLIP_R] = max(acc[A_MAX_SLIP_R], abs(row[CH.wheel_slip_right]))
@@ -160,7 +161,7 @@ def accumulate(acc, row, dt):
     dv.track(acc, A_DV, row, dt)  # half-shaft band, start-up, slip at mu 1: at the tick rate (no aliasing)
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def model_half(mp, ms, prog, sp, st, tick, b):
     """First half of a tick: the model side reads the measurements and writes setpoints and ECU CAN
     signals (in its stop mode while a safe stop runs); a non-finite value starts the fast stop; a running
@@ -172,7 +173,7 @@ def model_half(mp, ms, prog, sp, st, tick, b):
     safety.zero_nonfinite(b.ecu_tx)
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def finish_half(ms, sp, st, b, tick, row):
     """Last half of a tick, once the bench has answered (BENCH_CHANNELS of row filled): the model's trace
     channels, the summary accumulators, the non-finite guard on what came back, the limit check, and
@@ -188,9 +189,10 @@ def finish_half(ms, sp, st, b, tick, row):
 # cost an atomic incref/decref pair that numba's pruner could not remove across the tick's branches: 271 pairs
 # a tick, half of its 2.2 us (issue 13, counted with gdb). The tick allocates nothing, so it needs no runtime,
 # and an allocation added to it now fails to compile instead of slowing the loop. worker/ticks.py likewise, and
-# every helper the tick calls (`@njit(cache=True, _nrt=False)`): each is typed once and LLVM inlines it into the
-# entry points (rt_worker/jit.py), lowered with its own flags, so it must not bring the runtime back either.
-NO_NRT = {"cache": True, "_nrt": False}
+# every helper the tick calls (`@helper`, rt_worker/jit.py: _nrt=False too): each is typed once and LLVM
+# inlines it into the entry points, lowered with its own flags, so it must not bring the runtime back either.
+# No entry point is called as a first-class function: no cfunc wrappers.
+NO_NRT = {"cache": True, "_nrt": False, "no_cfunc_wrapper": True}
 
 
 @njit(**NO_NRT)

@@ -74,3 +74,16 @@ def test_the_tick_is_one_function_every_helper_inlined_by_llvm(compiled_ticks, f
         package = sorted(c[:80] for c in body[0] if jit.MARK in c)
         runtime = sorted(c for c in body[0] if "NRT" in c)
         assert package == [] and runtime == []
+
+
+def test_a_helper_called_from_python_runs_its_wrapped_twin():
+    """Helpers have no CPython wrapper (rt_worker/jit.py): numba would call a null entry point. Python reaches a twin
+    compiled with it (parameter validation calls tire.surface_peak, tests call helpers), same results."""
+    from rt_worker.model import tire
+    from rt_worker.paramset import load
+
+    assert isinstance(tire.surface_mu, jit.Helper) and tire.surface_mu.targetoptions["no_cpython_wrapper"]
+    p = load().model.tire
+    for i in range(len(p.burckhardt_c1)):
+        for s in (0.0, 0.05, 0.3, 2.0):
+            assert tire.surface_mu(p, i, s) == tire.surface_mu.py_func(p, i, s)

@@ -50,6 +50,7 @@ import yaml
 from numba import njit
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from rt_worker.jit import helper
 from rt_worker.params import MAPS_DIR
 from rt_worker.signals import CH
 
@@ -137,7 +138,7 @@ def init_block(acc: np.ndarray, base: int, dt: float, lim: DrivelineLimits) -> N
     acc[base + MU_MIN] = lim.slip_mu_min
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def _biquad(s, c, z, x):
     """Transposed direct form II: coefficients at s[c:c+5], state s[z], s[z+1]."""
     y = s[c] * x + s[z]
@@ -146,12 +147,12 @@ def _biquad(s, c, z, x):
     return y
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def _shaft_torque(row, k):
     return row[CH.halfshaft_torque_left_nm] if k == 0 else row[CH.halfshaft_torque_right_nm]
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def track(s, b, row, dt):
     """One tick (or trace sample) of the block at s[b:b+N_SLOTS]; row is the filled trace row."""
     t = row[CH.time_s]

@@ -16,8 +16,8 @@ torsional spring-dampers with a lash (backlash of the differential and the splin
 it they carry nothing; their torque is what the torque meters read.
 """
 
-from numba import njit
 
+from rt_worker.jit import helper
 from rt_worker.params import Param, ParamSpec
 
 INPUT_SPEC = ParamSpec("input_dyno", [
@@ -51,7 +51,7 @@ OUTPUT_SPEC = ParamSpec("output_dyno", [
 N_DELAY = 4   # ticks the loop-delay shift register holds
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def input_airgap(p, torque_now, mean_cmd, pulse_cmd, speed, h):
     """Current loop: (air-gap torque after one sub-step towards mean + pulse, 1.0 if the peak rating
     clipped the command else 0.0). The continuous ratings bound the mean; the pulse, zero-mean, only
@@ -65,7 +65,7 @@ def input_airgap(p, torque_now, mean_cmd, pulse_cmd, speed, h):
     return torque_now + (cmd - torque_now) * min(h / p.current_loop_lag_s, 1.0), clipped
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def output_torque(p, integ, w_set, w_set_rate, w, shaft_torque, h):
     """Speed PI with feed-forward; returns (motor torque, new integrator). Anti-windup: the integrator
     is held while the torque limit clips."""
@@ -79,7 +79,7 @@ def output_torque(p, integ, w_set, w_set_rate, w, shaft_torque, h):
     return min(max(t, -lim), lim), integ
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def delayed(x, base, n, value):
     """Push value into the shift register x[base:base + N_DELAY]; returns the value from n ticks ago
     (n = 0: value itself)."""
@@ -92,7 +92,7 @@ def delayed(x, base, n, value):
     return out
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def lash_twist(phi, lash):
     """Spring deflection of a shaft with total lash `lash`: 0 inside the gap, phi -+ lash/2 beyond it."""
     b = 0.5 * lash

@@ -15,8 +15,8 @@ the drive's sub-step.
 """
 
 import numpy as np
-from numba import njit
 
+from rt_worker.jit import helper
 from rt_worker.params import Param, ParamError, ParamSpec
 
 N_DOF = 4
@@ -88,18 +88,18 @@ def inertias(p, motor_inertia, pump_inertia) -> np.ndarray:
     return j
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def _share(p, e):
     return (p.mu_sliding + (p.mu_static - p.mu_sliding) * e) / p.mu_ref
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def friction_share(p, s):
     """mu(s)/mu_ref: the share of its capacity a wet clutch carries at slip s (the TCU knows this curve)."""
     return _share(p, np.exp(-abs(s) / p.mu_slip_speed_rad_s))
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def clutch_torque(p, cap, s):
     """(torque, d torque/d slip) of a wet clutch at slip s with capacity cap [N m]."""
     e = np.exp(-abs(s) / p.mu_slip_speed_rad_s)
@@ -111,7 +111,7 @@ def clutch_torque(p, cap, s):
     return t, d
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def solve_step(p, q, j, rows, cap_now, q_ext, h, mat, rhs, lin, elem_torque):
     """Advance q by h with external generalised forces q_ext (explicit) and all friction elements
     implicit. mat (N_DOF x N_DOF), rhs (N_DOF) and lin (N_ELEMENTS x 3) are scratch; elem_torque

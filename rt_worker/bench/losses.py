@@ -16,25 +16,25 @@ a shaft through zero speed (at rest it fades: no stiction in a mesh).
 """
 
 import numpy as np
-from numba import njit
 
 from rt_worker.bench import gearbox as gb
+from rt_worker.jit import helper
 
 SIGN_SPEED_RAD_S = 1.0
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def smooth_sign(w):
     return w / (abs(w) + SIGN_SPEED_RAD_S)
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def pump_drag(gp, w_in):
     """Oil-pump drag torque on the input [N m], opposing w_in."""
     return gp.oil_pump_drag_nm * smooth_sign(w_in) + gp.oil_pump_drag_nm_s_rad * w_in
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def mesh_loss(gp, rows, elem_torque, w_c):
     """Mesh-loss torque at the carrier [N m], opposing w_c: every ratio path carrying torque (both in a
     shift) loses (1 - eta) of its output torque |T_k a_k,c|."""

@@ -16,6 +16,7 @@ from rt_worker.bench import dynos, losses, tcu
 from rt_worker.bench import gearbox as gb
 from rt_worker.bench import interface as bi
 from rt_worker.bench import torque_converter as tc
+from rt_worker.jit import helper
 from rt_worker.model.torque_pulse import FOUR_PI, combustion_pulse, map_value
 
 
@@ -120,14 +121,14 @@ def initial_state(bp, s, w_engine, w_wheel, gear, selector):
     s.tcu[tcu.S_GEAR] = gear if selector >= 1 else 0.0
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def halfshaft(k, c, lash, phi, dw):
     """(spring, damper) torque of a half-shaft [N m]: the damper acts only where the lash is closed."""
     twist = dynos.lash_twist(phi, lash)
     return k * twist, (c * dw if twist != 0.0 or lash <= 0.0 else 0.0)
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def held_gain(k, n):
     """Gain over n sub-steps of a first-order lag x += (u - x) k with its input u held: 1 - (1 - k)^n.
     The lags stepped once per tick take it, so a held input moves them as the sub-stepped drive did."""
@@ -137,7 +138,7 @@ def held_gain(k, n):
     return 1.0 - r
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def step(bp, s, setp, tcu_rx, meas, tcu_tx, dt):
     """One tick of the bench: setpoints and the TCU's received CAN signals (ECU_TX order) in,
     measurements and the TCU's CAN signals (TCU_TX order) out.

@@ -28,10 +28,10 @@ tracking is closed on the measured slip, ds/dt = ds_ref/dt + k (s_ref - s), so a
 inertia is corrected on the way.
 """
 
-from numba import njit
 
 from rt_worker.bench import gearbox as gb
 from rt_worker.bench import torque_converter as tc
+from rt_worker.jit import helper
 from rt_worker.model.can_link import ECU_TX, TCU_TX
 from rt_worker.params import Param, ParamSpec
 
@@ -100,17 +100,17 @@ N_STATE = 16
 RPM = 30.0 / 3.141592653589793
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def _elem(gear):
     return gb.E_REVERSE if gear < 0 else gb.E_GEAR1 + gear - 1
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def _ratio(gp, gear):
     return -gp.reverse_ratio if gear < 0 else gp.gear_ratios[gear - 1]
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def step(p, gp, cp, x, cmd, cap, selector, gear_request, engine_torque_nm, w_pump, w_turbine, w_carrier,
          dt):
     """One TCU tick: fills cmd (capacity share per element, 0..1)."""
@@ -189,7 +189,7 @@ def step(p, gp, cp, x, cmd, cap, selector, gear_request, engine_torque_nm, w_pum
         x[S_LOCKUP_STATE] = 1.0
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def _profile(x, t):
     """(|slip| reference, its rate) of the inertia phase's profile (module doc) at time t in the phase."""
     s0, big_t, t_r, t_l = x[S_SLIP0], x[S_T_INERTIA], x[S_RISE], x[S_LAND]
@@ -203,7 +203,7 @@ def _profile(x, t):
     return 0.5 * a * rem * rem / t_l, -a * rem / t_l
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def _pull(p, x, slip):
     """Torque [N m, >= 0] that takes |slip| down the profile at time S_TIMER."""
     m_ref, rate_ref = _profile(x, x[S_TIMER])
@@ -211,7 +211,7 @@ def _pull(p, x, slip):
     return p.pull_inertia_kg_m2 * max(-rate, 0.0)
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def _enter_inertia(p, x, slip, t_in, up, power_on):
     x[S_PHASE] = 3.0
     x[S_TIMER] = 0.0
@@ -232,7 +232,7 @@ def _enter_inertia(p, x, slip, t_in, up, power_on):
     x[S_LAND] = max(t_l, 1e-3)
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def _shift(p, gp, x, cmd, cap, t_in, w_turbine, w_carrier, dt):
     x[S_TIMER] += dt
     g_from = int(x[S_FROM])
@@ -307,7 +307,7 @@ def _shift(p, gp, x, cmd, cap, t_in, w_turbine, w_carrier, dt):
             cmd[e_on] = 1.0
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def outputs(x, w_turbine, tx):
     """The TCU's CAN frame contents (TCU_TX order)."""
     tx[TX_GEAR] = x[S_GEAR]

@@ -3,8 +3,8 @@ branch for SR > 1. The table stores K; the code uses the capacity factor 1/K^2, 
 SR = 1 so drive and coast branches meet without a step.
 """
 
-from numba import njit
 
+from rt_worker.jit import helper
 from rt_worker.model.engine import RAD_S_PER_RPM, interp
 from rt_worker.params import Param, ParamError, ParamSpec, require_increasing
 
@@ -23,7 +23,7 @@ def validate(p, source):
         raise ParamError(f"{source}: key 'speed_ratio' must start at 0 (stall)")
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def capacity(p, sr):
     """1/K^2 [N m/rpm^2], extended to 0 at SR = 1 (no torque at coupling-free equal speeds)."""
     n = p.speed_ratio.shape[0]
@@ -37,7 +37,7 @@ def capacity(p, sr):
     return 1.0 / (k * k)
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def torques(p, w_pump, w_turbine):
     """(pump torque, turbine torque) [N m]: the pump's load and the turbine's drive."""
     n_p = w_pump / RAD_S_PER_RPM
@@ -55,7 +55,7 @@ def torques(p, w_pump, w_turbine):
     return tt, tt
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def torque_ratio(p, w_pump, w_turbine):
     """TR at the present speed ratio (the TCU's estimate of turbine torque uses it)."""
     if w_pump <= 1e-6 or w_turbine >= w_pump:

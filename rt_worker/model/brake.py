@@ -7,8 +7,8 @@ of the wheel's state), which is what keeps it cheap and stable at 250 us, and a 
 holds with phi constant instead of creeping.
 """
 
-from numba import njit
 
+from rt_worker.jit import helper
 from rt_worker.params import Param, ParamSpec
 
 SPEC = ParamSpec("brake", [
@@ -30,7 +30,7 @@ S_CAP = 2       # capacity now [N m], lagging the demand
 N_STATE = 3
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def torque(p, x, w, cap_nm, dt):
     """Brake torque opposing wheel speed w [rad/s] at demanded capacity cap_nm; advances the pressure and
     stick states. The capacity follows the demand through the hydraulics' first-order lag: a brake torque

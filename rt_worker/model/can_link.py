@@ -14,7 +14,8 @@ from typing import NamedTuple
 import can
 import cantools
 import numpy as np
-from numba import njit
+
+from rt_worker.jit import helper
 
 # The contract with the models: the ECU model writes a float64 array in ECU_TX order, the TCU (emulation)
 # one in TCU_TX order; the receiving side reads the same orders.
@@ -128,7 +129,7 @@ def load_can_link(
     return build(ECU_TX, ecu_msgs), build(TCU_TX, tcu_msgs)
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def quantize(value, factor, offset, minimum, maximum):
     """What a receiver decodes after cantools encodes `value` (scaling=True, decode_choices=False).
 
@@ -144,7 +145,7 @@ def quantize(value, factor, offset, minimum, maximum):
     return raw * factor + offset
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def can_link_step(tick, tx, rx, factor, offset, minimum, maximum, sig_msg, msg_period, msg_phase):
     """Deliver every frame due on `tick`: rx[i] = quantize(tx[i]) for its signals; rx holds otherwise.
 
@@ -162,7 +163,7 @@ def can_link_step(tick, tx, rx, factor, offset, minimum, maximum, sig_msg, msg_p
     return sent
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def can_link_step_spec(tick, tx, rx, spec):
     """can_link_step taking the CanLinkSpec itself: numba cannot star-unpack a NamedTuple inside njit code."""
     return can_link_step(

@@ -15,8 +15,7 @@ the car back), then holds it with the hold brake. Like a foot, the brake moves a
 
 import math
 
-from numba import njit
-
+from rt_worker.jit import helper
 from rt_worker.model import engine, vehicle
 from rt_worker.model.engine import interp_near
 from rt_worker.params import Param, ParamSpec
@@ -56,7 +55,7 @@ RAMP_END_SHARE = 0.05
 STOP_MU_SHARE = 0.5
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def schedule_speed(t_s, cyc_t, cyc_v, x, cursor):
     """The cycle's speed at t_s; x[cursor] keeps the index found, so the next tick's search is a step."""
     if cyc_t.shape[0] == 0 or t_s > cyc_t[cyc_t.shape[0] - 1]:
@@ -66,7 +65,7 @@ def schedule_speed(t_s, cyc_t, cyc_v, x, cursor):
     return v
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def control(p, ep, vp, bp_brake, x, t_s, v, grade, w_engine, drive_n, cyc_t, cyc_v, dt):
     """(pedal 0..1, brake 0..1) to follow the schedule; drive_n is the half-shafts' measured force [N]."""
     v_now = schedule_speed(t_s, cyc_t, cyc_v, x, S_CUR_NOW)
@@ -124,13 +123,13 @@ def control(p, ep, vp, bp_brake, x, t_s, v, grade, w_engine, drive_n, cyc_t, cyc
     return pedal, x[S_BRAKE]
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def brake_full_n(vp, bp_brake):
     """Braking force of all wheels at full demand [N]."""
     return (2.0 * bp_brake.front_torque_max_nm + bp_brake.rear_torque_max_nm) / vp.wheel_radius_m
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def ramp_brake(p, vp, bp_brake, x, v, grade, drive_n, a_max, v_ease, dt):
     """Brake demand 0..1 that takes the car to rest on the speed ramp x[S_STOP_VREF], pedal 0: feed-forward
     of the forces on the car (the half-shafts' drive_n included) plus P on the ramp's speed error; the hold
@@ -151,7 +150,7 @@ def ramp_brake(p, vp, bp_brake, x, v, grade, drive_n, a_max, v_ease, dt):
     return brake
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def stop_brake(p, vp, bp_brake, x, v, grade, drive_n, mu_road, decel_mps2, dt):
     """Brake demand 0..1 during a safe stop, pedal 0: the car follows a ramp to rest at decel_mps2 (or
     STOP_MU_SHARE of the road's friction, if lower), the output dynos follow the car; held at rest."""

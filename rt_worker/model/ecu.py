@@ -4,8 +4,8 @@ the mean torque shaped by a calibration table (depth, start, ramp-out per gear p
 """
 
 import numpy as np
-from numba import njit
 
+from rt_worker.jit import helper
 from rt_worker.model.engine import interp
 from rt_worker.params import Param, ParamError, ParamSpec, require_increasing
 
@@ -68,7 +68,7 @@ S_PEDAL_RATE = 11    # pedal rate, filtered like the pedal [1/s]
 N_STATE = 12
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def idle_torque(p, x, speed_rpm, idle_rpm, dt):
     """PI on the idle-speed error; the output is the least torque the engine is asked for."""
     err = idle_rpm - speed_rpm
@@ -78,13 +78,13 @@ def idle_torque(p, x, speed_rpm, idle_rpm, dt):
     return min(max(x[S_IDLE_INT] + p.idle_kp_nm_per_rpm * err, 0.0), p.idle_torque_max_nm)
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def is_kickdown(p, pedal, pedal_rate_per_s):
     """A driver asking for more power now: pedal near the floor, or pressed fast."""
     return pedal >= p.kickdown_pedal or pedal_rate_per_s >= p.kickdown_pedal_rate_per_s
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def shift_schedule(p, x, gear_now, speed_kmh, pedal, selector, shifting, dt):
     """Gear request from the shift maps (selector D), held while the TCU shifts.
 
@@ -130,7 +130,7 @@ def shift_schedule(p, x, gear_now, speed_kmh, pedal, selector, shifting, dt):
     return x[S_GEAR_REQ]
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def torque_cut(c, x, request, gear_from, gear_to, pedal, torque_mean_nm, dt):
     """Torque cut [N m] from the calibration table on the TCU's request (upshifts only)."""
     phase = x[S_CUT_PHASE]

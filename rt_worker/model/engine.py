@@ -11,8 +11,8 @@ factors; the pulse shapes live in the drive as crank-angle maps (torque_pulse.py
 """
 
 import numpy as np
-from numba import njit
 
+from rt_worker.jit import helper
 from rt_worker.params import Param, ParamSpec, require_increasing
 
 SPEC = ParamSpec("engine", [
@@ -51,7 +51,7 @@ N_STATE = 3
 RAD_S_PER_RPM = np.pi / 30.0
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def interp(x, xp, fp):
     """Linear interpolation with clamped ends; no allocation."""
     n = xp.shape[0]
@@ -64,7 +64,7 @@ def interp(x, xp, fp):
     return fp[lo] + w * (fp[lo + 1] - fp[lo])
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def lower_index(x, xp):
     """i with xp[i] <= x < xp[i + 1], for xp[0] < x < xp[-1] (binary search)."""
     lo = 0
@@ -78,7 +78,7 @@ def lower_index(x, xp):
     return lo
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def interp_near(x, xp, fp, hint):
     """interp, its bracket walked from `hint` (the lower index the last call returned): O(1) where x
     moves little between calls (a drive cycle's time, tick by tick), the same value as interp.
@@ -97,7 +97,7 @@ def interp_near(x, xp, fp, hint):
     return fp[lo] + w * (fp[lo + 1] - fp[lo]), lo
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def map_bounds(p, speed_rad_s):
     """(closed-pedal, full-pedal) brake torque of the map at this speed [N m], one grid search for both."""
     rpm = speed_rad_s / RAD_S_PER_RPM
@@ -114,7 +114,7 @@ def map_bounds(p, speed_rad_s):
     return t_mot, t_full
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def pedal_share(p, pedal):
     """Share of the map's torque span the pedal asks for, pedal^k (no pow call at k = 1)."""
     if pedal <= 0.0:
@@ -123,26 +123,26 @@ def pedal_share(p, pedal):
     return x if p.pedal_progression == 1.0 else x ** p.pedal_progression
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def share_pedal(p, share):
     """The pedal that asks for a share 0..1 of the span: share^(1/k), pedal_share's inverse."""
     return share if p.pedal_progression == 1.0 else share ** (1.0 / p.pedal_progression)
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def map_torque(p, speed_rad_s, pedal):
     """Steady-state brake torque T_map(w, pedal) at the flange [N m]."""
     t_mot, t_full = map_bounds(p, speed_rad_s)
     return t_mot + pedal_share(p, pedal) * (t_full - t_mot)
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def indicated_torque(p, speed_rad_s, brake_torque_nm):
     """Indicated torque T_i = T_brake + C_e w that makes brake_torque_nm at the flange in steady state."""
     return brake_torque_nm + p.friction_nm_s_rad * speed_rad_s
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def fuel_cut(p, x, rpm):
     """Rev limiter with hysteresis: the fuel goes off above the redline and comes back only below
     redline - hysteresis. Without the band the cut toggled at the redline itself and the 2nd-order lag
@@ -154,7 +154,7 @@ def fuel_cut(p, x, rpm):
     return x[S_FUEL_CUT] > 0.5
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def step(p, x, torque_request_nm, dt):
     """Advance the 2nd-order lag towards the requested torque (semi-implicit, stable at any dt used)."""
     wn = 2.0 * np.pi * p.lag_natural_freq_hz
@@ -164,7 +164,7 @@ def step(p, x, torque_request_nm, dt):
     return x[S_TORQUE]
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def torque_setpoint(p, torque_mean_nm, speed_rad_s, shaft_torque_meas_nm, motor_inertia_kg_m2):
     """Input-dyno mean torque setpoint, paper eq. 2, with a model-based causal dw/dt estimate;
     torque_mean_nm is the indicated torque T_e.

@@ -9,6 +9,7 @@ import numpy as np
 from numba import njit
 
 from rt_worker.bench import interface as bi
+from rt_worker.jit import helper
 from rt_worker.model import brake, driver, ecu, engine, vehicle
 from rt_worker.model.can_link import ECU_TX, TCU_TX
 from rt_worker.model.engine import RAD_S_PER_RPM, interp
@@ -112,14 +113,14 @@ def _misc() -> np.ndarray:
     return m
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def schedule_value(xs, ys, at, default):
     if xs.shape[0] == 0:
         return default
     return interp(at, xs, ys)
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def step_value(xs, ys, at, default):
     """Piecewise-constant profile (selector): the last value at or before `at`."""
     v = default
@@ -149,7 +150,7 @@ def initial_state(mp, ms, prog, v0, w_engine, gear):
     vehicle.initial_state(mp.vehicle, ms.body, ms.wheels, ms.brakes, v0)
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def finite(ms):
     """Every state the model carries from tick to tick is finite (misc's NaN slots mean "no override" and
     O_VREF is NaN without a cycle: both left out)."""
@@ -161,7 +162,7 @@ def finite(ms):
     return ok
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def step(mp, ms, prog, t, meas, rx, setp, tx, dt, stop_mps2):
     """One tick of the model side. stop_mps2 > 0: a safe stop runs (safety.py), and the model side follows
     it: pedal 0, the brake takes the car to rest at that deceleration, the ECU asks for no shift, and the

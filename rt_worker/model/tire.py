@@ -11,8 +11,8 @@ mu values gives the right curve shape (ice peaks at tiny slip, dry asphalt near 
 """
 
 import numpy as np
-from numba import njit
 
+from rt_worker.jit import helper
 from rt_worker.params import Param, ParamError, ParamSpec
 
 SPEC = ParamSpec("tire", [
@@ -31,14 +31,14 @@ def validate(p, source):
         raise ParamError(f"{source}: surfaces must be ordered by rising peak mu, got {peaks}")
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def surface_mu(p, i, s):
     """Burckhardt mu of surface i at slip magnitude s (clamped to the sliding limit)."""
     s = min(abs(s), 1.0)
     return p.burckhardt_c1[i] * (1.0 - np.exp(-p.burckhardt_c2[i] * s)) - p.burckhardt_c3[i] * s
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def surface_peak(p, i):
     c1 = p.burckhardt_c1[i]
     c2 = p.burckhardt_c2[i]
@@ -54,7 +54,7 @@ def surface_peaks(p) -> np.ndarray:
     return np.array([surface_peak(p, i) for i in range(4)])
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def blend(peaks, mu_peak):
     """(surface index lo, weight of lo + 1, scale) that give a curve of peak `mu_peak`."""
     lo = 0
@@ -69,7 +69,7 @@ def blend(peaks, mu_peak):
     return lo, (mu_peak - pa) / (pb - pa), 1.0
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def mu(p, peaks, slip, mu_peak):
     """Signed friction coefficient at band slip `slip` on a road of peak friction `mu_peak`."""
     lo, w, scale = blend(peaks, mu_peak)
@@ -77,7 +77,7 @@ def mu(p, peaks, slip, mu_peak):
     return m if slip >= 0.0 else -m
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def initial_slope(p, peaks, mu_peak):
     """d mu / d slip at zero slip (c1 c2 of the blended curve)."""
     lo, w, scale = blend(peaks, mu_peak)
@@ -87,13 +87,13 @@ def initial_slope(p, peaks, mu_peak):
     return scale * ((1.0 - w) * (c[lo] * d[lo] - e[lo]) + w * (c[lo + 1] * d[lo + 1] - e[lo + 1]))
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def relaxation_rate(p, v_x, slip_speed):
     """max(|v_x|, |r w|) / sigma [1/s], with r w = v_x + slip_speed."""
     return max(abs(v_x), abs(v_x + slip_speed)) / p.relaxation_length_m
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def band_step(p, u, slip_speed, v_x, dt):
     """New band deflection; the relaxation term is implicit so it is stable at any speed."""
     u = (u + dt * slip_speed) / (1.0 + dt * relaxation_rate(p, v_x, slip_speed))
@@ -101,7 +101,7 @@ def band_step(p, u, slip_speed, v_x, dt):
     return min(max(u, -lim), lim)
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def band_follow(p, peaks, u, force, f_z, mu_peak, slope, dt):
     """New band deflection under a wheel whose inertia is lumped into the body (ROLL): the force F_x is set
     by the wheel's moment balance, and the band takes it as F_z (mu(u/sigma) + d du/dt) = F_x. One backward
@@ -115,7 +115,7 @@ def band_follow(p, peaks, u, force, f_z, mu_peak, slope, dt):
     return min(max(u, -lim), lim)
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def band_force(p, peaks, u, u_rate, f_z, mu_peak):
     """F_x of the band: elastic part F_z mu(u/sigma) plus tread damping. At v = 0 the relaxation term
     vanishes and the wheel-on-band mode (about 40 Hz) would be undamped; the damping keeps the

@@ -17,7 +17,8 @@ from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit
+
+from rt_worker.jit import helper
 
 FOUR_PI = 4.0 * math.pi
 MAP_FORMAT = "til-etp-maps"
@@ -77,7 +78,7 @@ def inertia_map(
     return g
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def map_index(n, theta_rad):
     """(i, j, frac): theta between samples i and j = i + 1 (mod n) of an n-point map spanning 4*pi;
     theta any real (large, negative)."""
@@ -92,14 +93,14 @@ def map_index(n, theta_rad):
     return i, j, pos - i
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def map_value(table, theta_rad):
     """Periodic linear interpolation of a crank-angle map spanning 4*pi."""
     i, j, frac = map_index(table.shape[0], theta_rad)
     return table[i] + frac * (table[j] - table[i])
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def combustion_pulse(theta_rad, k_c, first, g_c):
     """Combustion pulse [N m]: sum_j k_c[first + j] * g_c[j](theta) over the basis maps g_c (n_basis, n),
     which share their angle grid: one index for all."""
@@ -110,7 +111,7 @@ def combustion_pulse(theta_rad, k_c, first, g_c):
     return out
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def _bracket(grid, v):
     """Index i and weight w with v = (1-w) grid[i] + w grid[i+1], clamped to the grid ends."""
     n = grid.shape[0]
@@ -122,7 +123,7 @@ def _bracket(grid, v):
     return i, (v - grid[i]) / (grid[i + 1] - grid[i])
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def kc_bracket(speed_rpm, pedal, kc_speed_rpm, kc_pedal):
     """Grid cell and weights (i, wi, j, wj) of (speed, pedal): the basis maps share the grid, so one
     search serves them all (kc_value)."""
@@ -131,14 +132,14 @@ def kc_bracket(speed_rpm, pedal, kc_speed_rpm, kc_pedal):
     return i, wi, j, wj
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def kc_lookup(speed_rpm, pedal, kc_speed_rpm, kc_pedal, kc_table):
     """Combustion modulation factor k_c [N m]: bilinear in (speed, pedal), clamped outside the grid."""
     i, wi, j, wj = kc_bracket(speed_rpm, pedal, kc_speed_rpm, kc_pedal)
     return kc_value(kc_table, i, wi, j, wj)
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def kc_value(kc_table, i, wi, j, wj):
     """k_c of one basis map in the cell kc_bracket found."""
     a = kc_table[i, j] + wj * (kc_table[i, j + 1] - kc_table[i, j])

@@ -20,6 +20,7 @@ road load and the front axle load shifted by the longitudinal acceleration.
 import numpy as np
 from numba import njit
 
+from rt_worker.jit import helper
 from rt_worker.model import brake, tire
 from rt_worker.params import Param, ParamSpec
 
@@ -76,12 +77,12 @@ V_ACCEL = 2          # [m/s^2]
 N_BODY_STATE = 3
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def wheel_inertia(p, i):
     return p.rear_axle_inertia_kg_m2 if i == 2 else p.front_wheel_inertia_kg_m2
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def road_load(p, v):
     """Coastdown road load [N], opposing v; smooth through v = 0."""
     return (p.coastdown_a_n * v / (abs(v) + p.rolling_eps_mps) + p.coastdown_b_n_per_mps * v
@@ -105,7 +106,7 @@ def initial_state(p, body, wheels, brakes, v0):
         brakes[i, brake.S_CAP] = 0.0
 
 
-@njit(cache=True, _nrt=False)
+@helper
 def step(p, tp, peaks, bp, body, wheels, brakes, shaft_l_nm, shaft_r_nm, brake_demand, mu_l, mu_r, mu_rear,
          grade, dt):
     r = p.wheel_radius_m

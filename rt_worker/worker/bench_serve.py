@@ -20,6 +20,7 @@ import numpy as np
 from numba import njit
 
 from rt_worker import sim
+from rt_worker.jit import helper
 from rt_worker.worker import handover, paced, ticks, wire
 
 RECV_WAIT_S = 0.01      # the blocking receive wakes this often to look at the watchdog and the quit flag
@@ -62,7 +63,7 @@ def make_sv(fd: int, link_timeout_s: float, drop_after: int | None) -> np.ndarra
     return sv
 
 
-@njit(nogil=True, cache=True, _nrt=False)
+@helper
 def _from_peer(addr, peer):
     for i in range(_PEER_BYTES):
         if addr[i] != peer[i]:

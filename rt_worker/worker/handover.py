@@ -11,7 +11,8 @@ loop for the remote TCU's frames (worker/paced.py) and by the bench server's loo
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+
+from rt_worker.jit import helper
 
 SEQ, SEEN = 0, 1   # slots of the int64 `seq` array: the publisher's count, the count the loop last took
 
@@ -28,7 +29,7 @@ def publish(seq: np.ndarray, slots: np.ndarray, values) -> None:
     seq[SEQ] += 1
 
 
-@njit(nogil=True, cache=True, _nrt=False)
+@helper
 def take(seq, slots, dst):
     """Compiled side: copy the latest whole set into dst if there is a new one; True if it did."""
     n = seq[SEQ]

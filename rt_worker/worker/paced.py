@@ -29,6 +29,7 @@ from numba.extending import intrinsic
 from rt_worker import safety, sim
 from rt_worker.bench import interface as bi
 from rt_worker.bench import plant
+from rt_worker.jit import helper
 from rt_worker.model import can_link
 from rt_worker.worker import clock, handover, wire
 
@@ -86,20 +87,20 @@ L_TICKS, L_MAX_NS, L_OVERRUNS, L_STALLS, L_LATE_PREV, L_WORK_MAX_NS = range(6)
 N_LAT = 6
 
 
-@njit(nogil=True, cache=True, _nrt=False)
+@helper
 def now_ns(ts):
     _clock_gettime(np.int32(CLOCK_MONOTONIC), ts.ctypes.data)
     return ts[0] * 1_000_000_000 + ts[1]
 
 
-@njit(nogil=True, cache=True, _nrt=False)
+@helper
 def _bin(ns):
     if ns < clock.FINE_NS:
         return ns // 1000
     return min(clock.FINE_BINS + (ns - clock.FINE_NS) // clock.COARSE_NS, clock.N_BINS)
 
 
-@njit(nogil=True, cache=True, _nrt=False)
+@helper
 def _pace(deadline, ts, lat, lat_bins, period_ns):
     """Spin until the deadline; record how late it was (clock.Lateness's bins and counters). Returns the time."""
     now = now_ns(ts)
@@ -128,7 +129,7 @@ def empty_loop(n, lat, lat_bins, ts, period_ns):
         nxt += period_ns
 
 
-@njit(nogil=True, cache=True, _nrt=False)
+@helper
 def _apply_commands(ctl, cmds, st, ms, tick):
     while ctl[C_CMD_READ] < ctl[C_CMD_WRITE]:
         ctl[C_CMD_TICK] = tick
@@ -141,7 +142,7 @@ def _apply_commands(ctl, cmds, st, ms, tick):
         ctl[C_CMD_READ] += 1
 
 
-@njit(nogil=True, cache=True, _nrt=False)
+@helper
 def _exchange(lk, session, mac, scratch, outb, inb, reply, b, row, tick, ts):
     """One tick over the bench's UDP link (docs/bench-protocol.md, worker side): send the setpoints, spin on the
     socket until the reply with this seq or the deadline; fill b.meas and the bench's trace channels. A tick with

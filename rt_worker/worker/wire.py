@@ -33,9 +33,10 @@ from numba import njit, types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
+from rt_worker.jit import helper
 from rt_worker.worker.bench_auth import TAG_BYTES
 
-_JIT = {"cache": True, "nogil": True, "_nrt": False}
+_JIT = {"cache": True, "nogil": True, "_nrt": False, "no_cfunc_wrapper": True}
 
 HEADER_BYTES = 24  # struct "<4sQIq"
 SETP_MAGIC, WARMUP_MAGIC, MEAS_MAGIC = b"TILs", b"TILw", b"TILm"
@@ -99,7 +100,7 @@ def _rotr32(typingctx, x, n):
     return types.uint64(types.uint64, types.uint64), codegen
 
 
-@njit(**_JIT)
+@helper
 def _rotr(x, n):
     return _rotr32(x, np.uint64(n))
 
@@ -176,7 +177,7 @@ def _hmac(state, buf, n, scratch):
     _compress(scratch, _H, scratch)
 
 
-@njit(**_JIT)
+@helper
 def _tag_byte(scratch, i):
     return (np.uint64(scratch[_H + i // 4]) >> np.uint64(24 - 8 * (i % 4))) & _FF
 
@@ -244,14 +245,14 @@ def _bits_f64(typingctx, u):
     return types.float64(types.uint64), codegen
 
 
-@njit(**_JIT)
+@helper
 def _put(buf, off, v, nbytes):
     """Little-endian store of the low nbytes of v (uint64); LLVM merges the byte stores."""
     for i in range(nbytes):
         buf[off + i] = (v >> np.uint64(8 * i)) & _FF
 
 
-@njit(**_JIT)
+@helper
 def _get(buf, off, nbytes):
     v = _Z
     for i in range(nbytes):
