@@ -80,6 +80,16 @@ class Helper(CPUDispatcher):
     so its own cache files and symbols), compiled with the wrapper the first time Python calls it (parameter
     validation, tests). Compiled code calls the helper itself."""
 
+    def add_overload(self, cres):
+        # _nrt=False: a returned array (any value with a meminfo) would reach a caller with the runtime without its
+        # reference, and be freed under it
+        from numba.core.registry import cpu_target
+
+        if cpu_target.target_context.data_model_manager[cres.signature.return_type].contains_nrt_meminfo():
+            raise TypeError(f"helper {self.py_func.__qualname__} returns {cres.signature.return_type}: a helper has "
+                            "no numba runtime (_nrt=False); return scalars or tuples of scalars")
+        super().add_overload(cres)
+
     def __call__(self, *args, **kwargs):
         twin = self.__dict__.get("_til_twin")
         if twin is None:

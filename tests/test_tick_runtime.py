@@ -87,3 +87,20 @@ def test_a_helper_called_from_python_runs_its_wrapped_twin():
     for i in range(len(p.burckhardt_c1)):
         for s in (0.0, 0.05, 0.3, 2.0):
             assert tire.surface_mu(p, i, s) == tire.surface_mu.py_func(p, i, s)
+
+
+
+def test_a_helper_returning_an_array_does_not_compile():
+    """Helpers are compiled with `_nrt=False` and some are called from code with the runtime (the initial states,
+    parameter validation's twins): a returned array would come back without its reference and be freed under its
+    caller (numba itself refuses a new array without the runtime, not an argument returned). jit.Helper refuses both."""
+    @jit.helper
+    def same(a):
+        return a
+
+    @njit
+    def caller(a):
+        return same(a).sum()
+
+    with pytest.raises(TypeError, match="numba runtime"):
+        caller(np.ones(3))
