@@ -74,8 +74,8 @@ def test_udp_bench_on_the_realtime_clock_runs_in_the_compiled_loop_with_the_tcu_
     # TCU's frames handed into the loop (a shift with its torque cut needs the TCU's request to reach the model)
     port, key = _port(), tmp_path / "bench.key"
     server = _bench_server(port, can_bus, key)
-    try:   # a 50 ms deadline: this test is about the path, not the machine (til worker-bench measures that)
-        run, summary = _udp_run(port, can_bus, key, 10.0, clock="realtime", udp_timeout_s=0.05)
+    try:   # a 500 ms deadline: this test is about the path, not the machine (the VM pauses 10-100 ms at times)
+        run, summary = _udp_run(port, can_bus, key, 10.0, clock="realtime", udp_timeout_s=0.5)
     finally:
         server.kill()
     assert run._paced and summary["timing"]["ticks"] >= 40000   # the compiled loop's own lateness counters
