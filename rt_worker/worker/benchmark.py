@@ -73,10 +73,19 @@ def _port(kind=socket.SOCK_STREAM) -> int:
         return s.getsockname()[1]
 
 
+def _off_the_loop_core(pid: int) -> None:
+    """A process of the benchmark onto the cores other than the loop's (it pins itself to the highest); its
+    threads made later inherit that."""
+    cores = os.sched_getaffinity(0)
+    if len(cores) > 1:
+        os.sched_setaffinity(pid, cores - {max(cores)})
+
+
 def realtime_run(bench: str, duration_s: float, max_lost: int) -> dict:
     trace_addr = f"tcp://127.0.0.1:{_port()}"
     pub = TracePublisher(trace_addr)
     drain = subprocess.Popen([sys.executable, "-c", DRAIN, trace_addr])
+    _off_the_loop_core(drain.pid)   # the consumer stands in for the backend: not on the loop's core either
     server = None
     try:
         kw = {}
@@ -91,9 +100,7 @@ def realtime_run(bench: str, duration_s: float, max_lost: int) -> dict:
                     break
             else:
                 raise RuntimeError("til bench-server did not start")
-            cores = os.sched_getaffinity(0)
-            if len(cores) > 1:   # the bench server on the other core(s): the loop pins itself to the last one
-                os.sched_setaffinity(server.pid, cores - {max(cores)})
+            _off_the_loop_core(server.pid)   # the bench server on the other core(s)
             kw = {"can": BusConfig("udp_multicast", None, {"port": can_port}),
                   "bench_address": ("127.0.0.1", port), "max_lost": max_lost}
         run = WorkerRun(scenario.load("ftp75"), "realtime", bench, duration_s, publisher=pub, **kw)

@@ -51,8 +51,7 @@ def run(wr, poll, heartbeat) -> None:
     svc = _Service(wr, ring, can_ring, n_ecu, lat, ctl, rx)
     loop.start()   # (it inherits this thread's cores and pins itself to the last: RealtimeSetup)
     cores = os.sched_getaffinity(0)
-    if len(cores) > 1:   # this thread keeps off the loop's core
-        os.sched_setaffinity(0, cores - {max(cores)})
+    moved = _off_the_loop_core(loop.native_id, cores)
     try:
         try:
             while loop.is_alive():
@@ -67,7 +66,11 @@ def run(wr, poll, heartbeat) -> None:
             loop.join()
             raise
     finally:
-        os.sched_setaffinity(0, cores)
+        for tid in moved:
+            try:
+                os.sched_setaffinity(tid, cores)
+            except OSError:   # a thread that has ended meanwhile
+                pass
         if not wr.bench.in_process_plant:
             wr.bench.absorb_link(link[0])
             if wr.bench.link_failed and wr.fault is None:
@@ -81,6 +84,25 @@ def run(wr, poll, heartbeat) -> None:
     if ctl[paced.C_EXIT] == paced.X_LIMIT:
         raise RuntimeError(f"safe stop did not reach rest within {(s.tick - wr._stop_tick) * sim.DT:.1f} s")
     wr._end(s.tick)
+
+
+def _off_the_loop_core(loop_tid: int, cores: set[int]) -> list[int]:
+    """Every other thread of this process (this one, ZeroMQ's I/O threads, python-can's) onto the cores other than
+    the loop's (the highest), so none of them lands on it and takes its time slice there: on the 2-core VM those
+    threads were the run's stalls of 1-100 ms the empty-loop baseline beside it did not have. Returns the moved."""
+    if len(cores) < 2:
+        return []
+    moved = []
+    for name in os.listdir("/proc/self/task"):
+        tid = int(name)
+        if tid == loop_tid:
+            continue
+        try:
+            os.sched_setaffinity(tid, cores - {max(cores)})
+            moved.append(tid)
+        except OSError:
+            pass
+    return moved
 
 
 def _loop_thread(wr, ring, can_ring, ctl, lat, errors, link, rx) -> None:

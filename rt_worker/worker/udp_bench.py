@@ -35,6 +35,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+import os
 import socket
 import struct
 import sys
@@ -52,6 +53,7 @@ from rt_worker.bench import tcu
 from rt_worker.bench.interface import Bench
 from rt_worker.worker.bench_auth import TAG_BYTES, Mac, ensure_key, load_key, nonce
 from rt_worker.worker.can_bus import BusConfig, CanNode
+from rt_worker.worker.clock import RealtimeSetup
 
 DEFAULT_KEY_FILE = Path("data/bench.key")  # beside the backend's default DATA folder (git-ignored)
 
@@ -483,7 +485,7 @@ class _RunLoop:
     (python-can: the ECU's frames handed in, the TCU's replayed from the loop's ring)."""
 
     def __init__(self, server: BenchServer, s, session: int, peer):
-        from rt_worker.worker import bench_serve, handover, paced, wire
+        from rt_worker.worker import bench_serve, handover, wire
 
         self.server, self.s, self._bs = server, s, bench_serve
         self.sv = bench_serve.make_sv(server.sock.fileno(), server.link_timeout_s, server.drop_after_ticks)
@@ -496,11 +498,10 @@ class _RunLoop:
                      wire.make_scratch(), np.frombuffer(server.inb, dtype=np.uint8),
                      np.zeros(REPLY_SIZE, dtype=np.uint8), *self.rx, self.tx_ring, np.zeros(2, dtype=np.int64)]
         self._warm()
-        self.sent_ticks = 0
+        self._notes: list[str] = []
         self._stop = threading.Event()
         self._can = threading.Thread(target=self._serve_can, name="til-bench-can", daemon=True)
         self._can.start()
-        self._paced = paced
 
     def _warm(self) -> None:
         """Compile (or load) the loop on scratch copies, so the first tick answers in time (no socket: it quits)."""
@@ -519,7 +520,15 @@ class _RunLoop:
         srv.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO,
                             struct.pack("ll", 0, int(bs.RECV_WAIT_S * 1e6)))
         try:
-            bs.serve_ticks(*self.args)
+            # SCHED_FIFO where allowed: the thread sleeps in recvfrom between ticks, and a datagram must wake it at
+            # once, ahead of the CAN thread and anything else on its core (a normal thread's wake-up waited behind
+            # them: 3.6 % of replies past the 200 us deadline on the 2-core VM). Pinned to the lowest core of its
+            # set (the worker's loop pins itself to the highest).
+            with RealtimeSetup(cpu=min(os.sched_getaffinity(0)), fifo=True) as rt:
+                if rt.notes != self._notes:
+                    self._notes = rt.notes
+                    srv.log(f"bench-server: tick loop {', '.join(rt.notes)}")
+                bs.serve_ticks(*self.args)
         finally:
             srv.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, struct.pack("ll", 0, 0))
             srv.last_seq, srv.ticks, srv.warmups = int(sv[bs.V_LAST_SEQ]), int(sv[bs.V_TICKS]), int(sv[bs.V_WARMUPS])
