@@ -46,6 +46,10 @@ def run(wr, poll, heartbeat) -> None:
     link = paced.make_link() if wr.bench.in_process_plant else wr.bench.link_arrays()
     rx = handover.make(b.ecu_rx)   # the remote TCU's signals, from the service thread to the loop
     errors: list[BaseException] = []
+    # every page the loop will write, touched now: np.zeros maps pages on their first write, and on the VM such a
+    # fault inside the run (the host backing a new page) stalled the loop ~2.3 ms, 1-2 times a minute
+    for a in (ring, can_ring, s.trace[s.rows:]):
+        a.fill(0)
     loop = threading.Thread(target=_loop_thread, name="til-rt-loop", daemon=True,
                             args=(wr, ring, can_ring, ctl, lat, errors, link, rx))
     svc = _Service(wr, ring, can_ring, n_ecu, lat, ctl, rx)

@@ -492,6 +492,7 @@ class _RunLoop:
         b = s.buf
         self.rx = handover.make(b.tcu_rx)
         self.tx_ring = np.zeros((bench_serve.TX_RING, 1 + len(b.tcu_tx)))
+        self.tx_ring.fill(0.0)   # its pages touched now, not by the tick loop (worker/service.py says why)
         self.args = [s.params.bench, s.ps, b, server.row, np.zeros(bi.N_SETPOINTS), np.zeros(N_REPLY), self.sv,
                      np.array([session], dtype=np.uint64), bench_serve.sockaddr(*peer),
                      np.zeros(bench_serve.ADDR_BYTES, dtype=np.uint8), wire.mac_state(server.key),
