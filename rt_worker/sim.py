@@ -192,6 +192,16 @@ def finish_half(ms, sp, st, b, tick, row):
 # every helper the tick calls (`@helper`, rt_worker/jit.py: _nrt=False too): each is typed once and LLVM
 # inlines it into the entry points, lowered with its own flags, so it must not bring the runtime back either.
 # No entry point is called as a first-class function: no cfunc wrappers.
+@helper
+def inprocess_bench(bp, ps, can_e, can_t, b, tick, row):
+    """The bench part of a tick with this process's plant, between the halves (here and in worker/paced.py): the
+    ECU's frames through the CAN link model to the TCU, the plant step, the TCU's frames back, its trace channels."""
+    can_link.can_link_step_spec(tick, b.ecu_tx, b.tcu_rx, can_e)
+    plant.step(bp, ps, b.setp, b.tcu_rx, b.meas, b.tcu_tx, DT)
+    can_link.can_link_step_spec(tick, b.tcu_tx, b.ecu_rx, can_t)
+    record_bench(row, ps)
+
+
 NO_NRT = {"cache": True, "_nrt": False, "no_cfunc_wrapper": True}
 
 
@@ -203,10 +213,7 @@ def run_ticks(mp, ms, prog, bp, ps, sp, st, can_e, can_t, b, tick0, n, decim, tr
     for i in range(n):
         tick = tick0 + i
         model_half(mp, ms, prog, sp, st, tick, b)
-        can_link.can_link_step_spec(tick, b.ecu_tx, b.tcu_rx, can_e)
-        plant.step(bp, ps, b.setp, b.tcu_rx, b.meas, b.tcu_tx, DT)
-        can_link.can_link_step_spec(tick, b.tcu_tx, b.ecu_rx, can_t)
-        record_bench(row, ps)
+        inprocess_bench(bp, ps, can_e, can_t, b, tick, row)
         finish_half(ms, sp, st, b, tick, row)
         if tick % decim == 0 and row0 + rows < trace.shape[0]:
             for c in range(row.shape[0]):

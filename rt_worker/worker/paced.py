@@ -28,9 +28,7 @@ from numba.extending import intrinsic
 
 from rt_worker import safety, sim
 from rt_worker.bench import interface as bi
-from rt_worker.bench import plant
 from rt_worker.jit import helper
-from rt_worker.model import can_link
 from rt_worker.worker import clock, handover, wire
 
 CLOCK_MONOTONIC = 1   # the clock time.monotonic_ns() reads on Linux
@@ -212,10 +210,7 @@ def run_paced(mp, ms, prog, bp, ps, sp, st, can_e, can_t, b, decim, trace, row, 
         # the tick, as sim.run_ticks
         sim.model_half(mp, ms, prog, sp, st, tick, b)
         if not udp:
-            can_link.can_link_step_spec(tick, b.ecu_tx, b.tcu_rx, can_e)
-            plant.step(bp, ps, b.setp, b.tcu_rx, b.meas, b.tcu_tx, sim.DT)
-            can_link.can_link_step_spec(tick, b.tcu_tx, b.ecu_rx, can_t)
-            sim.record_bench(row, ps)
+            sim.inprocess_bench(bp, ps, can_e, can_t, b, tick, row)
         elif lk[LK_FAILED] == 0:   # a dead link is not waited on: the drives' communication-loss reaction acts
             _exchange(lk, session, mac, scratch, outb, inb, reply, b, row, tick, ts)
             if lk[LK_FAILED] != 0:   # a fault stop: it overrides a stop already running, keeps its ramps
