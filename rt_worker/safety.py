@@ -223,6 +223,14 @@ def begin(st, reason):
 
 
 @helper
+def fault(st):
+    """A fault stop (the bench link or the loop failed): begins one, or takes over the reason of the stop already
+    running, keeping its ramps, so the run ends faulted."""
+    begin(st, R_FAULT)
+    st.s[S_REASON] = R_FAULT
+
+
+@helper
 def model_decel_mps2(sp, st):
     """The deceleration the model side brakes its car at: 0 while no stop runs."""
     s = st.s

@@ -213,10 +213,8 @@ def run_paced(mp, ms, prog, bp, ps, sp, st, can_e, can_t, b, decim, trace, row, 
             sim.inprocess_bench(bp, ps, can_e, can_t, b, tick, row)
         elif lk[LK_FAILED] == 0:   # a dead link is not waited on: the drives' communication-loss reaction acts
             _exchange(lk, session, mac, scratch, outb, inb, reply, b, row, tick, ts)
-            if lk[LK_FAILED] != 0:   # a fault stop: it overrides a stop already running, keeps its ramps
-                if ss[safety.S_ACTIVE] == 0.0:
-                    safety.begin(st, safety.R_FAULT)
-                ss[safety.S_REASON] = safety.R_FAULT
+            if lk[LK_FAILED] != 0:
+                safety.fault(st)
         sim.finish_half(ms, sp, st, b, tick, row)
         if udp:
             handover.take(rx_seq, rx, b.ecu_rx)

@@ -150,7 +150,8 @@ class WorkerRun:
                             np.zeros((paced.N_CMDS, 3)), self.lateness.counters(), np.zeros_like(self.lateness.bins),
                             np.zeros_like(self.lateness.work_bins), np.zeros(2, dtype=np.int64), PERIOD_NS,
                             *paced.make_link(), *handover.make(b.ecu_rx))
-        safety.begin(st, safety.R_STOP)  # a numba dispatcher too: its first call would stall a tick
+        safety.begin(st, safety.R_STOP)  # numba dispatchers too: their first call would stall a tick
+        safety.fault(st)
 
     # commands from the backend (any thread-free caller between ticks)
     def request_stop(self, reason_code: int) -> None:
@@ -279,8 +280,7 @@ class WorkerRun:
         commands, CAN or publishing) until the measurements are at rest, at most _teardown_ticks()."""
         s = self.s
         st = s.safety_state
-        safety.begin(st, safety.R_FAULT)  # (a stop not yet running starts from the measured speeds)
-        st.s[safety.S_REASON] = safety.R_FAULT
+        safety.fault(st)  # (a stop not yet running starts from the measured speeds)
         try:
             for _ in range(self._teardown_ticks()):
                 tick = s.tick
@@ -327,9 +327,7 @@ class WorkerRun:
             ticks.tick_finish(ms, sp, st, b, tick, row, ring, k)
             if failed and self.fault is None:
                 self.fault = f"bench link: {bench.failure}"
-                if ss[safety.S_ACTIVE] == 0.0:
-                    safety.begin(st, safety.R_FAULT)
-                ss[safety.S_REASON] = safety.R_FAULT  # overrides a stop already running, keeps its ramps
+                safety.fault(st)
             ecu.receive_into(b.ecu_rx)
             if tick % decim == 0 and s.rows < s.trace.shape[0]:
                 s.trace[s.rows] = row
