@@ -54,6 +54,7 @@ from rt_worker.bench.interface import Bench
 from rt_worker.worker.bench_auth import TAG_BYTES, Mac, ensure_key, load_key, nonce
 from rt_worker.worker.can_bus import BusConfig, CanNode
 from rt_worker.worker.clock import RealtimeSetup
+from rt_worker.worker.paced import N_REPLY
 
 DEFAULT_KEY_FILE = Path("data/bench.key")  # beside the backend's default DATA folder (git-ignored)
 
@@ -68,7 +69,6 @@ class BenchAddress(NamedTuple):
 DEFAULT_ADDRESS = BenchAddress("127.0.0.1", 47600)
 HEADER = struct.Struct("<4sQIq")
 SETP_MAGIC, MEAS_MAGIC, WARMUP_MAGIC = b"TILs", b"TILm", b"TILw"
-N_REPLY = bi.N_MEASUREMENTS + len(sim.BENCH_CHANNELS)
 TICK_SIZE = HEADER.size + 8 * bi.N_SETPOINTS + TAG_BYTES
 REPLY_SIZE = HEADER.size + 8 * N_REPLY + TAG_BYTES
 LINK_TIMEOUT_S = 0.2  # default; a loaded test host may stall a process longer (--link-timeout)
