@@ -5,13 +5,13 @@ import os
 from pathlib import Path
 
 # Modules with no numba code whose names no numba code reads (the njit code lives in model/, bench/,
-# safety.py, sim.py, worker/ticks.py, worker/paced.py, wire.py, handover.py, bench_serve.py,
+# safety.py, sim.py, worker/paced.py, wire.py, handover.py, bench_serve.py,
 # analysis/driveline_validity.py; constants come from
 # signals.py, params, the components, worker/clock.py). Editing these must not recompile the step: the suite
 # and every worker process would spend minutes on it.
 _PURE_PYTHON_DIRS = ("analysis", "calibration", "etp", "worker")
 _PURE_PYTHON_FILES = ("cli.py", "benchmark.py", "plot.py", "cycles.py", "scenario.py")
-_NUMBA_IN_PURE_DIRS = ("worker/ticks.py", "worker/paced.py", "worker/clock.py",  # the step, the compiled loops
+_NUMBA_IN_PURE_DIRS = ("worker/paced.py", "worker/clock.py",  # the compiled loop
                        "worker/wire.py", "worker/handover.py", "worker/bench_serve.py",
                        "analysis/driveline_validity.py")                        # and what they read
 

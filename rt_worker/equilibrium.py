@@ -60,7 +60,7 @@ def frozen(prog: side.Program, hold_w: float | None) -> side.Program:
         ev_t=prog.ev_t[keep], ev_kind=prog.ev_kind[keep], ev_value=prog.ev_value[keep])
 
 
-def _pre_roll(s, run_ticks, dt, prog, tick0: int):
+def _pre_roll(s, dt, prog, tick0: int):
     """Run the loop on prog in chunks until settled; returns (the next tick, the last chunk's mean
     half-shaft torque sum)."""
     n = int(round(CHUNK_S / dt))
@@ -72,8 +72,7 @@ def _pre_roll(s, run_ticks, dt, prog, tick0: int):
     last = None
     t = 0.0
     while True:
-        ran, _ = run_ticks(s.params.model, s.ms, prog, s.params.bench, s.ps, guards_only, s.safety_state, s.can_e,
-                           s.can_t, s.buf, tick0, n, 1, trace, 0, s.row)
+        ran, _ = s.ticks(tick0, n, 1, trace, 0, safety_params=guards_only, prog=prog)
         tick0 += ran
         t += ran * dt
         if s.safety_state.s[safety.S_ACTIVE]:
@@ -86,16 +85,16 @@ def _pre_roll(s, run_ticks, dt, prog, tick0: int):
         last = now
 
 
-def settle(s, run_ticks, dt: float, v0: float, w_wheel: float) -> None:
-    """Bring the Simulation s (states from its first guess) to its start equilibrium; run_ticks is sim's
-    loop body, dt its tick. Sets s.start_halfshaft_nm, the static half-shaft torque sum it settled at."""
+def settle(s, dt: float, v0: float, w_wheel: float) -> None:
+    """Bring the Simulation s (states from its first guess) to its start equilibrium (its `ticks`, sim.run_ticks),
+    dt its tick. Sets s.start_halfshaft_nm, the static half-shaft torque sum it settled at."""
     prog = s.prog
-    tick, s.start_halfshaft_nm = _pre_roll(s, run_ticks, dt, frozen(prog, w_wheel if not prog.hold_output else
+    tick, s.start_halfshaft_nm = _pre_roll(s, dt, frozen(prog, w_wheel if not prog.hold_output else
                                           float(np.interp(0.0, prog.wheel_t, prog.wheel_v))), 0)
     braked = prog.closed_loop or (prog.brake_t.shape[0] and np.interp(0.0, prog.brake_t, prog.brake_v) > 0.0)
     vehicle_settled = abs(v0) < REST_MPS and not prog.hold_output and braked
     if vehicle_settled:
-        _, s.start_halfshaft_nm = _pre_roll(s, run_ticks, dt, frozen(prog, None), tick)
+        _, s.start_halfshaft_nm = _pre_roll(s, dt, frozen(prog, None), tick)
     ms = s.ms
     keep = [a.copy() for a in (ms.engine, ms.ecu, ms.driver)]
     held = [a.copy() for a in (ms.body, ms.wheels, ms.brakes)]

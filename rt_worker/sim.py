@@ -1,9 +1,15 @@
 """The headless run (`til sim`): scenario -> model side + CAN link + SimulatedBench, ticked at 250 us.
 
 `run_ticks` is the one loop body for every clock: batch runs call it for many ticks at once, the
-real-time worker calls it for one tick per period. It allocates nothing, and the trace row and the
+real-time worker's compiled loop (worker/paced.py) ticks the same halves, and a bench adapter or clock that
+steps in Python calls it for one part of one tick (PART_*). It allocates nothing, and the trace row and the
 summary accumulators are filled inside it at the full tick rate (so nothing is aliased away by the
 recording rate).
+
+Order within a tick: model half -> ECU frames to the TCU -> bench -> TCU frames to the ECU -> the model's
+trace channels, accumulators and limit check (finish half). Stepped in Python, the worker carries the frames
+over python-can between the parts instead of the in-loop CAN link model; with the in-process TCU on a
+`virtual` bus and the cantools-exact CAN nodes its trace is bit-identical to `til sim`.
 """
 
 from __future__ import annotations
@@ -188,32 +194,53 @@ def finish_half(ms, sp, st, b, tick, row):
 # _nrt=False: no numba runtime in the tick. Every namedtuple field or array bound to a name inside the loop
 # cost an atomic incref/decref pair that numba's pruner could not remove across the tick's branches: 271 pairs
 # a tick, half of its 2.2 us (issue 13, counted with gdb). The tick allocates nothing, so it needs no runtime,
-# and an allocation added to it now fails to compile instead of slowing the loop. worker/ticks.py likewise, and
+# and an allocation added to it now fails to compile instead of slowing the loop. worker/paced.py likewise, and
 # every helper the tick calls (`@helper`, rt_worker/jit.py: _nrt=False too): each is typed once and LLVM
 # inlines it into the entry points, lowered with its own flags, so it must not bring the runtime back either.
 # No entry point is called as a first-class function: no cfunc wrappers.
 @helper
-def inprocess_bench(bp, ps, can_e, can_t, b, tick, row):
-    """The bench part of a tick with this process's plant, between the halves (here and in worker/paced.py): the
-    ECU's frames through the CAN link model to the TCU, the plant step, the TCU's frames back, its trace channels."""
-    can_link.can_link_step_spec(tick, b.ecu_tx, b.tcu_rx, can_e)
+def bench_step(bp, ps, b, row):
+    """The simulated bench's tick: the plant step and its trace channels (the bench server's loop runs it too,
+    worker/bench_serve.py)."""
     plant.step(bp, ps, b.setp, b.tcu_rx, b.meas, b.tcu_tx, DT)
-    can_link.can_link_step_spec(tick, b.tcu_tx, b.ecu_rx, can_t)
     record_bench(row, ps)
+
+
+@helper
+def inprocess_bench(bp, ps, can_e, can_t, b, tick, row, can):
+    """The bench part of a tick with this process's plant, between the halves (here and in worker/paced.py): with
+    `can`, the ECU's frames through the CAN link model to the TCU before the plant step and the TCU's frames back
+    after it (without: a Python caller carries them over python-can)."""
+    if can:
+        can_link.can_link_step_spec(tick, b.ecu_tx, b.tcu_rx, can_e)
+    bench_step(bp, ps, b, row)
+    if can:
+        can_link.can_link_step_spec(tick, b.tcu_tx, b.ecu_rx, can_t)
 
 
 NO_NRT = {"cache": True, "_nrt": False, "no_cfunc_wrapper": True}
 
+# run_ticks' part: the whole tick n times, or one part of one tick for a caller that steps in Python between them
+PART_ALL, PART_MODEL, PART_BENCH, PART_FINISH = 0, 1, 2, 3
+
 
 @njit(**NO_NRT)
-def run_ticks(mp, ms, prog, bp, ps, sp, st, can_e, can_t, b, tick0, n, decim, trace, row0, row):
+def run_ticks(mp, ms, prog, bp, ps, sp, st, can_e, can_t, b, tick0, n, decim, trace, row0, row, part):
     """Advance up to n ticks from tick0; every `decim`-th tick goes into trace[row0 + k]. Stops early once a
-    safe stop has brought the bench to (measured) rest. Returns (ticks run, rows written)."""
+    safe stop has brought the bench to (measured) rest. Returns (ticks run, rows written).
+
+    part != PART_ALL: only that part of tick tick0 (n = 1): the model half, the in-process bench without the CAN
+    link model, or the finish half (the bench has filled b.meas and the bench channels of row) with the row
+    recorded as for decim = 1. Each part is written once here, so the tick compiles once for every caller."""
     rows = 0
     for i in range(n):
         tick = tick0 + i
-        model_half(mp, ms, prog, sp, st, tick, b)
-        inprocess_bench(bp, ps, can_e, can_t, b, tick, row)
+        if part == PART_ALL or part == PART_MODEL:
+            model_half(mp, ms, prog, sp, st, tick, b)
+        if part == PART_ALL or part == PART_BENCH:
+            inprocess_bench(bp, ps, can_e, can_t, b, tick, row, part == PART_ALL)
+        if part == PART_MODEL or part == PART_BENCH:
+            return 1, 0
         finish_half(ms, sp, st, b, tick, row)
         if tick % decim == 0 and row0 + rows < trace.shape[0]:
             for c in range(row.shape[0]):
@@ -236,7 +263,9 @@ class Simulation:
     """One scenario, set up and ready to tick (batch here; the RT worker drives run_ticks itself)."""
 
     def __init__(self, sc: Scenario, cycle_override: str | None = None, duration_s: float | None = None,
-                 record_rate_hz: float | None = None, params: ParameterSet | None = None):
+                 record_rate_hz: float | None = None, params: ParameterSet | None = None, settle: bool = True):
+        """settle=False leaves the states at their first guess, unsettled: for compiling on them only
+        (worker/warm.py), never for a run."""
         if cycle_override is not None:
             sc = sc.model_copy(update={"cycle": cycle_override, "profile": None})
         self.scenario = sc
@@ -258,7 +287,8 @@ class Simulation:
         self.trace = np.zeros((self.n_ticks // self.decim + 1, N_CHANNELS))
         self.rows = 0
         self.tick = 0
-        self._initial_state()
+        if settle:
+            self._initial_state()
 
     def _initial_state(self):
         mp, bp = self.params.model, self.params.bench
@@ -288,16 +318,22 @@ class Simulation:
         self.buf.meas[bi.M_OUT_SPEED_R] = w_wheel
         self.buf.ecu_rx[side.RX_GEAR] = gear
         self.buf.ecu_rx[side.RX_TARGET] = gear
-        equilibrium.settle(self, run_ticks, DT, v0, w_wheel)   # from this first guess to the start equilibrium
+        equilibrium.settle(self, DT, v0, w_wheel)   # from this first guess to the start equilibrium
         self.buf.acc[:] = make_buffers().acc
         self.buf.acc[A_LAST_GEAR] = self.ps.tcu[tcu.S_GEAR]
         self.e0 = plant.stored_energy(bp, self.ps)
 
+    def ticks(self, tick0: int, n: int, decim: int, trace: np.ndarray, row0: int, part: int = PART_ALL,
+              safety_params=None, prog=None):
+        """run_ticks on this run's state (its safety limits and program unless given)."""
+        prog = self.prog if prog is None else prog
+        sp = self.safety if safety_params is None else safety_params
+        return run_ticks(self.params.model, self.ms, prog, self.params.bench, self.ps, sp, self.safety_state,
+                         self.can_e, self.can_t, self.buf, tick0, n, decim, trace, row0, self.row, part)
+
     def advance(self, n: int) -> None:
         n = min(n, self.n_ticks - self.tick)
-        ran, rows = run_ticks(self.params.model, self.ms, self.prog, self.params.bench, self.ps, self.safety,
-                              self.safety_state, self.can_e, self.can_t, self.buf, self.tick, n, self.decim,
-                              self.trace, self.rows, self.row)
+        ran, rows = self.ticks(self.tick, n, self.decim, self.trace, self.rows)
         self.rows += rows
         self.tick += ran
         if self.safety_state.s[safety.S_DONE]:

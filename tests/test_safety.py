@@ -7,7 +7,6 @@ import pytest
 from rt_worker import safety, scenario, sim
 from rt_worker.bench import interface as bi
 from rt_worker.signals import CH, N_CHANNELS
-from rt_worker.worker import ticks
 
 NAN, INF = float("nan"), float("inf")
 BASE = {"name": "t", "profile": {"pedal": [[0, 0.0], [1, 0.2]]}, "duration_s": 2.0}
@@ -130,6 +129,6 @@ def test_a_nonfinite_measurement_starts_the_fast_stop_in_its_tick():
     s.advance(400)
     assert s.safety_state.s[safety.S_ACTIVE] == 0.0
     s.buf.meas[bi.M_OUT_TORQUE_L] = np.nan       # the bench's answer of this tick
-    ticks.tick_finish(s.ms, s.safety, s.safety_state, s.buf, s.tick, s.row, np.zeros((1, len(s.row))), 0)
+    s.ticks(s.tick, 1, 1, np.zeros((1, len(s.row))), 0, sim.PART_FINISH)
     assert s.safety_state.s[safety.S_ACTIVE] == 1.0 and s.safety_state.s[safety.S_REASON] == safety.R_NONFINITE
     assert safety.REASONS[safety.R_NONFINITE] == "nonfinite"

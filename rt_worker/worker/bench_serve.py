@@ -21,7 +21,7 @@ from numba import njit
 
 from rt_worker import sim
 from rt_worker.jit import helper
-from rt_worker.worker import handover, paced, ticks, wire
+from rt_worker.worker import handover, paced, wire
 
 RECV_WAIT_S = 0.01      # the blocking receive wakes this often to look at the watchdog and the quit flag
 TX_RING = 4096          # ticks of TCU values the CAN thread may fall behind (1 s)
@@ -112,7 +112,7 @@ def serve_ticks(bp, ps, b, row, setp_in, vals, sv, session, peer, addr, mac, scr
             handover.take(rx_seq, rx, b.tcu_rx)
             for i in range(setp_in.shape[0]):
                 b.setp[i] = setp_in[i]
-            ticks.bench_tick(bp, ps, b, row)   # (typed once; LLVM inlines it, rt_worker/jit.py)
+            sim.bench_step(bp, ps, b, row)
             for i in range(n_meas):
                 vals[i] = b.meas[i]
             for k in range(chans.shape[0]):

@@ -1,13 +1,14 @@
 """The `inprocess` bench adapter: this process's SimulatedBench (bench/plant.py) and the TCU's CAN node.
 
-Its tick is the til-sim step's bench part (worker/ticks.bench_tick) between the TCU node's receive and send; on
-the batch clock the runner does not call it but runs sim.run_ticks in blocks (in_process_plant).
+Its tick is the til-sim step's bench part (sim.run_ticks' PART_BENCH) between the TCU node's receive and send; on
+the batch clock and in the compiled real-time loop the runner does not call it: those run the plant themselves
+(in_process_plant).
 """
 
 from __future__ import annotations
 
+from rt_worker import sim
 from rt_worker.bench.interface import Bench
-from rt_worker.worker import ticks
 from rt_worker.worker.can_bus import CanNode
 
 
@@ -19,12 +20,12 @@ class InProcessBench(Bench):
         self.tcu: CanNode | None = None
 
     def connect(self, s, can) -> None:
-        self.bp, self.ps = s.params.bench, s.ps
+        self.s = s
         self.tcu = CanNode("TCU", can)
 
     def exchange(self, tick: int, b, row) -> bool:
         self.tcu.receive_into(b.tcu_rx)
-        ticks.bench_tick(self.bp, self.ps, b, row)
+        self.s.ticks(tick, 1, 1, self.s.trace, 0, sim.PART_BENCH)   # (b, row: the run's s.buf, s.row)
         self.tcu.send_due(tick, b.tcu_tx)
         return True
 

@@ -210,7 +210,7 @@ def run_paced(mp, ms, prog, bp, ps, sp, st, can_e, can_t, b, decim, trace, row, 
         # the tick, as sim.run_ticks
         sim.model_half(mp, ms, prog, sp, st, tick, b)
         if not udp:
-            sim.inprocess_bench(bp, ps, can_e, can_t, b, tick, row)
+            sim.inprocess_bench(bp, ps, can_e, can_t, b, tick, row, True)
         elif lk[LK_FAILED] == 0:   # a dead link is not waited on: the drives' communication-loss reaction acts
             _exchange(lk, session, mac, scratch, outb, inb, reply, b, row, tick, ts)
             if lk[LK_FAILED] != 0:

@@ -14,7 +14,7 @@ Clocks:
 - `realtime` with a bench that speaks the wire protocol (compiled_link: the `udp` adapter): the same compiled
   loop with the bench exchange in it (worker/wire.py) instead of the plant; the ECU's frames leave through the
   CAN ring and python-can, the remote TCU's come back decoded through an rx slot (service thread).
-- `realtime` with any other bench: the loop per tick, in Python around the numba halves (worker/ticks.py): pace
+- `realtime` with any other bench: the loop per tick, in Python around the parts of sim.run_ticks' tick: pace
   -> commands -> watchdog -> model half -> ECU CAN frames -> bench exchange (the adapter: bench/interface.py) ->
   finish half -> ECU CAN frames back -> trace ring, block publish, events.
 - `stepped`: the same loop without pacing (the real-time path at full speed: python-can, a command poll
@@ -38,7 +38,7 @@ import numpy as np
 
 from rt_worker import safety, sim
 from rt_worker.signals import N_CHANNELS
-from rt_worker.worker import bench_adapters, contract, handover, paced, service, ticks
+from rt_worker.worker import bench_adapters, contract, handover, paced, service
 from rt_worker.worker.can_bus import BusConfig, CanNode
 from rt_worker.worker.clock import PERIOD_NS, Lateness, RealtimeSetup, busy_wait_until
 from rt_worker.worker.contract import BLOCK_TICKS, TIMING_EVENT_TICKS
@@ -131,15 +131,9 @@ class WorkerRun:
     def _warm(self) -> None:
         """Compile (or load from the cache) the tick functions on scratch copies, so tick 0 is on time."""
         s = self.s
+        # (sim.run_ticks, whole ticks or their parts, is compiled: the Simulation's start pre-roll ran it)
         ms, ps, b, st = (copy.deepcopy(x) for x in (s.ms, s.ps, s.buf, s.safety_state))
         row = np.zeros_like(s.row)
-        ticks.tick_model(s.params.model, ms, s.prog, s.safety, st, 0, b)
-        ticks.bench_tick(s.params.bench, ps, b, row)
-        ticks.tick_finish(ms, s.safety, st, b, 0, row, self.ring, 0)
-        if self.blockwise:
-            can_e, can_t = copy.deepcopy(s.can_e), copy.deepcopy(s.can_t)  # the CAN link model holds state too
-            sim.run_ticks(s.params.model, ms, s.prog, s.params.bench, ps, s.safety, st, can_e, can_t, b, 0, 1, 1,
-                          np.zeros_like(self.ring), 0, row)
         if self._paced:
             ctl = paced.make_ctl(1, 1)
             ctl[paced.C_QUIT] = 1
@@ -284,10 +278,10 @@ class WorkerRun:
         try:
             for _ in range(self._teardown_ticks()):
                 tick = s.tick
-                ticks.tick_model(s.params.model, s.ms, s.prog, s.safety, st, tick, s.buf)
+                s.ticks(tick, 1, 1, self.ring, 0, sim.PART_MODEL)
                 if not self.bench.link_failed:
                     self.bench.exchange(tick, s.buf, s.row)
-                ticks.tick_finish(s.ms, s.safety, st, s.buf, tick, s.row, self.ring, tick % BLOCK_TICKS)
+                s.ticks(tick, 1, 1, self.ring, tick % BLOCK_TICKS, sim.PART_FINISH)
                 s.tick = tick + 1
                 if st.s[safety.S_DONE] or self._link_lost_at_rest():
                     return
@@ -296,8 +290,7 @@ class WorkerRun:
 
     def _loop(self, poll, heartbeat) -> None:
         s = self.s
-        mp, prog, sp, st = s.params.model, s.prog, s.safety, s.safety_state
-        ms, b, row, ring = s.ms, s.buf, s.row, self.ring
+        st, b, row, ring = s.safety_state, s.buf, s.row, self.ring
         ecu, bench, pub, lat = self.ecu, self.bench, self.publisher, self.lateness
         realtime = self.clock == "realtime"
         n_end = s.n_ticks
@@ -315,7 +308,7 @@ class WorkerRun:
                 lat.add(started - next_ns)
                 next_ns += PERIOD_NS
             self._before_step(tick, n_end, poll, heartbeat, watchdog_ns)
-            ticks.tick_model(mp, ms, prog, sp, st, tick, b)
+            s.ticks(tick, 1, 1, ring, 0, sim.PART_MODEL)
             ecu.send_due(tick, b.ecu_tx)
             k = tick % BLOCK_TICKS
             # a dead link is not waited on: the drives' own communication-loss reaction takes over
@@ -324,7 +317,7 @@ class WorkerRun:
             if not failed:
                 bench.exchange(tick, b, row)
                 failed = bench.link_failed
-            ticks.tick_finish(ms, sp, st, b, tick, row, ring, k)
+            s.ticks(tick, 1, 1, ring, k, sim.PART_FINISH)
             if failed and self.fault is None:
                 self.fault = f"bench link: {bench.failure}"
                 safety.fault(st)
@@ -386,16 +379,15 @@ class WorkerRun:
     def _loop_blocks(self, poll, heartbeat) -> None:
         """The batch clock with the in-process bench: sim.run_ticks a block at a time (see the docstring)."""
         s = self.s
-        mp, bp, prog, sp, st = s.params.model, s.params.bench, s.prog, s.safety, s.safety_state
-        ms, ps, b, row, ring, pub = s.ms, s.ps, s.buf, s.row, self.ring, self.publisher
-        n_end, decim, ss = s.n_ticks, s.decim, st.s
+        ring, pub = self.ring, self.publisher
+        n_end, decim, ss = s.n_ticks, s.decim, s.safety_state.s
         limit_ticks = n_end + int(TEARDOWN_LIMIT_S / sim.DT)
         watchdog_ns = None if self.watchdog_s is None or heartbeat is None else int(self.watchdog_s * 1e9)
         tick = 0
         while True:
             self._before_step(tick, n_end, poll, heartbeat, watchdog_ns)
             n = BLOCK_TICKS if tick >= n_end else min(BLOCK_TICKS, n_end - tick)  # a block ends at the end tick
-            ran, _ = sim.run_ticks(mp, ms, prog, bp, ps, sp, st, s.can_e, s.can_t, b, tick, n, 1, ring, 0, row)
+            ran, _ = s.ticks(tick, n, 1, ring, 0)
             keep = np.flatnonzero((np.arange(tick, tick + ran) % decim) == 0)[: s.trace.shape[0] - s.rows]
             s.trace[s.rows: s.rows + len(keep)] = ring[keep]
             s.rows += len(keep)

@@ -10,7 +10,8 @@ import pytest
 from rt_worker import safety, scenario, sim
 from rt_worker.bench import interface as bi
 from rt_worker.signals import CH
-from rt_worker.worker import runner, ticks
+from rt_worker.worker import runner
+from rt_worker.worker.inprocess_bench import InProcessBench
 from rt_worker.worker.ipc import MemoryPublisher
 from rt_worker.worker.runner import WorkerRun
 
@@ -114,13 +115,14 @@ def test_batch_reports_the_same_alarm_events_as_stepped():
 
 def test_a_stuck_encoder_is_never_at_rest(monkeypatch):
     """The left dyno's encoder reads 5 rad/s whatever happens: the stop cannot be confirmed, the run faults."""
-    plant_tick = ticks.bench_tick
+    exchange = InProcessBench.exchange
 
-    def stuck(bp, ps, b, row):
-        plant_tick(bp, ps, b, row)
+    def stuck(self, tick, b, row):
+        exchange(self, tick, b, row)
         b.meas[bi.M_OUT_SPEED_L] = 5.0
+        return True
 
-    monkeypatch.setattr(ticks, "bench_tick", stuck)  # the in-process bench adapter's plant tick
+    monkeypatch.setattr(InProcessBench, "exchange", stuck)  # the in-process bench adapter's tick
     monkeypatch.setattr(runner, "TEARDOWN_LIMIT_S", 2.0)
 
     def poll(run):

@@ -35,7 +35,13 @@ def test_warm_compiles_every_entry_point_once_then_the_cache_serves_them(tmp_pat
         # one line as it starts (the wait has a name), one when it is done
         assert len(lines) == 2 and lines[1].startswith(f"{tag}compiled "), log
     for r in cold:
-        assert r["compiles"] > 0 and r["cache_misses"] > 0 and r["cache_hits"] == 0, r
+        assert r["compiles"] > 0, r
+        if r["compiled_in"] == "here":
+            assert r["cache_misses"] > 0 and r["cache_hits"] == 0, r
+        else:   # two cores or more: the bench server's loop compiled beside the others (warm.py), loaded here
+            assert r["name"] == "bench-server" and r["cache_misses"] == 0, r
+            assert "til warm: the second process compiled " in log, log
+    assert [r["compiled_in"] for r in cold].count("here") >= 2
 
     cached, log = _til_warm(tmp_path / "numba")
     for r in cached:
