@@ -64,8 +64,21 @@ def install() -> None:
         _mark_inline(mod)
         return mod
 
+    orig_optimize = lib._optimize_final_module
+
+    def _optimize_final_module(self):
+        if not any(MARK in fn.name for fn in self._final_module.functions if not fn.is_declaration):
+            return orig_optimize(self)
+        # numba runs a cheap module pipeline first to bring refcount operations together for its refcount
+        # pruning, then the full one; the package's code runs without the runtime (_nrt=False: no refcounts), so
+        # the full pipeline alone gives the same code, at about half the optimisation time
+        mpm, pb = self._codegen._module_pass_manager()
+        with self._recorded_timings.record("Module passes (full optimization)", pb):
+            mpm.run(self._final_module, pb)
+
     _get_module_for_linking._til_inline = True
     lib._get_module_for_linking = _get_module_for_linking
+    lib._optimize_final_module = _optimize_final_module
 
 
 # A helper is only ever called from compiled code, so it needs neither of numba's wrappers: the CPython wrapper (it

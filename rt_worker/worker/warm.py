@@ -10,7 +10,8 @@ server. A second `til warm` only loads the cache (about a second) and says so.
 With two cores or more, the bench's side of the tick (the plant, the worker's wire exchange, the bench server's
 loop: `_bench_side`) compiles in a second process while this one compiles the model's side: numba writes each
 function's cache entry as it is done, and a compile here that reaches a function the other process has finished
-loads it instead of compiling it again (on this 2-core machine the cold `til warm` drops from ~46 s to ~30 s).
+loads it instead of compiling it again (on this 2-core machine the cold `til warm` drops from ~46 s to ~33 s; with
+rt_worker/jit.py's single optimisation pipeline, ~28 s).
 
 Entry points (each runs the product's own set-up code, on scratch state, nothing is kept):
 - sim: `sim.Simulation` (its start pre-roll runs `sim.run_ticks`, the whole inlined step) and its summary,
@@ -26,9 +27,9 @@ import os
 import subprocess
 import sys
 import time
-from pathlib import Path
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 SCENARIO = "ftp75"
 
