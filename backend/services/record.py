@@ -77,6 +77,7 @@ def record(sc, path: str | Path, duration_s: float | None = None, rates_hz: dict
             run.close()
         if rerun is not None:
             rerun.close()
+            rerun.wait_optimized()
     tmp.replace(path)
     s = run.s
     return summary, sim.SimResult(sc.name, as_records(s.trace[: s.rows]), summary, s.cycle)

@@ -26,6 +26,11 @@ share their kept times, so they go out as Arrow record batches of up to SERIES_P
 ~4x cheaper than one send_columns per series. The sends of one cut are spread over the following
 write_block calls, so no single call pays for all ~43 series.
 
+Closing compacts the finished .rrd (`rerun rrd optimize`: a 20 s run's ~500 chunks of one send each become ~90,
+one per entity and ~2 MiB) in a background thread, so the caller (the backend's run service, under its lock) does
+not wait for it: the optimised file replaces the written one atomically when done (`wait_optimized`); until then,
+or if it fails (counted in stats, the file kept as written), the written file is served, complete and valid.
+
 `RerunServer` runs rerun's gRPC proxy (and by default its web viewer) bound to 127.0.0.1 only: the rerun CLI
 and SDK bind 0.0.0.0 by default, which must not happen on a test-cell machine.
 """
@@ -56,6 +61,7 @@ FLUSH_S = 2.0             # sim time buffered before a send (each send is a chun
                           # overhead each: at 0.5 s a full FTP-75 was 260 MB of .rrd, at 2 s ~130 MB)
 MAX_PENDING_ROWS = 20000  # also send when sim time stalls, so the buffer stays bounded
 SERIES_PER_SEND = 8       # rerun takes ~40 us per series and send: pieces of 8 keep each write_block short
+OPTIMIZE_TIMEOUT_S = 600.0  # `rerun rrd optimize` of the finished file (~0.1 s per 20 s of run here)
 LOOPBACK = "127.0.0.1"
 ALARM_LEVELS = {"warning": "WARN", "alarm": "ERROR", "shutdown": "CRITICAL"}
 _PALETTE = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
@@ -140,9 +146,11 @@ class RerunSink:
         self._mark_s: float | None = None  # sim time of the last cut
         self._last_t_s = 0.0
         self._closed = False
+        self._optimizer: threading.Thread | None = None
         self._stats = {"blocks": 0, "rows": 0, "samples_sent": 0, "sends": 0, "events_logged": 0,
                        "events_ignored": 0, "errors": 0, "first_error": None, "blocks_after_close": 0,
                        "live": False, "rrd_path": str(rrd_path) if rrd_path else None,
+                       "optimized": False, "optimize_s": None,
                        "rates_hz": {g.hz: len(g.cols) for g in self._groups}}
 
         self._rec = rr.RecordingStream(application_id, recording_id=run_id)
@@ -255,6 +263,16 @@ class RerunSink:
                 self._rec.disconnect()
             except Exception as e:
                 self._error(f"disconnect: {e}")
+            if self.rrd_path is not None and Path(self.rrd_path).is_file():
+                optimizing_path(Path(self.rrd_path)).touch()   # before close returns: wait_final sees it
+                self._optimizer = threading.Thread(target=self._optimize, name="til-rrd-optimize", daemon=True)
+                self._optimizer.start()
+
+    def wait_optimized(self, timeout_s: float | None = None) -> bool:
+        """After close: wait for the compaction; True once the .rrd on disk is the optimised one."""
+        if self._optimizer is not None:
+            self._optimizer.join(timeout_s)
+        return self.stats["optimized"]
 
     @property
     def stats(self) -> dict:
@@ -268,6 +286,25 @@ class RerunSink:
         self.close()
 
     # -- internals ---------------------------------------------------------------------------------------------
+
+    def _optimize(self) -> None:
+        """`rerun rrd optimize` into a sibling file, then an atomic replace (a reader sees one file or the other)."""
+        path = Path(self.rrd_path)
+        tmp = optimizing_path(path)
+        t0 = time.perf_counter()
+        try:
+            r = subprocess.run([_rerun_executable(), "rrd", "optimize", str(path), "-o", str(tmp)],
+                               capture_output=True, text=True, timeout=OPTIMIZE_TIMEOUT_S, stdin=subprocess.DEVNULL)
+            if r.returncode != 0:
+                raise RuntimeError(r.stderr.strip().splitlines()[-1:] or f"exit {r.returncode}")
+            os.replace(tmp, path)
+        except Exception as e:  # the written file stays: complete, only not compacted
+            with self._lock:
+                self._error(f"optimize: {e}")
+            tmp.unlink(missing_ok=True)
+            return
+        with self._lock:
+            self._stats["optimized"], self._stats["optimize_s"] = True, round(time.perf_counter() - t0, 3)
 
     def _error(self, message: str) -> None:
         self._stats["errors"] += 1
@@ -344,6 +381,22 @@ class RerunSink:
         plots = [rrb.TimeSeriesView(origin=f"/{t}", name=t) for t in topics]
         return rrb.Blueprint(rrb.Vertical(rrb.Grid(*plots), rrb.TextLogView(origin="/events", name="events"),
                                           row_shares=[4, 1]), collapse_panels=True)
+
+
+def optimizing_path(path: Path) -> Path:
+    """The sibling file a compaction writes into (it exists while one runs)."""
+    return path.with_name(path.name + ".optimizing")
+
+
+def wait_final(path: Path, timeout_s: float = OPTIMIZE_TIMEOUT_S) -> bool:
+    """Wait until no compaction of the .rrd at path is running (a download then serves the final file); False at
+    the timeout."""
+    deadline = time.monotonic() + timeout_s
+    while optimizing_path(path).exists():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.05)
+    return True
 
 
 def _rerun_executable() -> str:

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import websockets
 
-from backend.services import archive
+from backend.services import archive, rerun_sink
 from rt_worker import scenario
 from rt_worker.signals import NAMES, SIGNALS
 from rt_worker.worker.ipc import MemoryPublisher
@@ -91,6 +91,7 @@ def test_batch_ftp75_gives_the_til_sim_summary_and_a_complete_archive(backend, r
     events = archive.read_events(mcap)
     assert [e["to"] for e in events if e.get("type") == "state"] == ["ready", "running", "stopping", "finished"]
     rerun_ok("mcap", "check", str(mcap))
+    assert rerun_sink.wait_final(mcap.with_suffix(".rrd"), 120.0)   # its compaction after the run
     rerun_ok("rrd", "verify", str(mcap.with_suffix(".rrd")))
 
 
@@ -159,6 +160,7 @@ def test_realtime_run_streams_live_and_archives_exactly_what_the_worker_produced
     meta = archive.read_metadata(mcap)["til.run"]
     assert meta["run_id"] == run_id and meta["clock"] == "realtime" and len(meta["parameter_set_sha256"]) == 64
     rerun_ok("mcap", "check", str(mcap))
+    assert rerun_sink.wait_final(mcap.with_suffix(".rrd"), 120.0)   # its compaction after the run
     rerun_ok("rrd", "verify", str(mcap.with_suffix(".rrd")))
     # downloads and exports
     for kind in ("mcap", "rrd", "mf4"):

@@ -12,7 +12,7 @@ from backend import auth
 from backend.api.deps import DB, CsvQuery, Downloader, Manager, Operator, TicketKey, Viewer, ticket_query
 from backend.db import OperatorAction, RunRow
 from backend.schemas import ActionOut, RunDetail, RunIn, RunOut, SetIn, StopOut, TicketIn, TicketOut
-from backend.services import catalog, exports
+from backend.services import catalog, exports, rerun_sink
 from rt_worker.worker.contract import RUN_ACTIVE as ACTIVE
 from rt_worker.worker.contract import SETTABLE
 
@@ -154,6 +154,8 @@ async def download(run_id: str, kind: Literal["mcap", "rrd", "mf4", "csv"], csv:
         await _export(exports.POOL.mf4(mcap, path))
     elif not path.exists():
         raise HTTPException(404, f"run {run_id} has no {kind} file")
+    elif kind == "rrd":   # its compaction after the run (rerun_sink): serve the final file
+        await asyncio.to_thread(rerun_sink.wait_final, path)
     return FileResponse(path, media_type=media, filename=f"{run_id}.{kind}")
 
 

@@ -53,6 +53,7 @@ def feed(sink: RerunSink, seconds: float, block: int = 100, offset: float = 0.0)
 
 
 def verify(path: Path) -> None:
+    assert rerun_sink.wait_final(path, 60.0)   # as a download does: not while the compaction replaces the file
     r = subprocess.run([_rerun_executable(), "rrd", "verify", str(path)], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr[-2000:]
 
@@ -60,6 +61,7 @@ def verify(path: Path) -> None:
 def read_rrd(path: Path):
     """{entity: (time_ns, values (n, 3))}, {entity: static columns}, recording entries. Tolerates a file
     without footer (a live download)."""
+    assert rerun_sink.wait_final(path, 60.0)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         reader = RrdReader(path)
@@ -107,17 +109,13 @@ def test_rrd_decimation_values_envelope_events(tmp_path):
     before_close = sink.stats
     sink.close()
     sink.close()  # idempotent
+    assert sink.wait_optimized(60.0)
     st = sink.stats
     assert st["errors"] == 0, st["first_error"]
     assert st["rows"] == len(src) and st["events_logged"] == 3 and st["events_ignored"] == 1
     verify(path)
     # sent every FLUSH_S of sim time while running, not only at close: one chunk per entity and send
     assert 0 < before_close["samples_sent"] < st["samples_sent"]
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        chunks = [c for c in RrdReader(path).stream() if c.entity_path == "/engine/engine_speed_rpm"]
-    sends = 3.0 / FLUSH_S
-    assert sends - 1 <= len([c for c in chunks if not c.is_static]) <= sends + 2
 
     series, static, recordings = read_rrd(path)
     assert [r.recording_id for r in recordings] == ["run-a"]
@@ -346,3 +344,60 @@ def test_live_server_dying_mid_run_is_counted_not_raised(tmp_path):
     verify(tmp_path / "x.rrd")  # the file is complete regardless
     _, v = read_rrd(tmp_path / "x.rrd")[0]["/engine/engine_speed_rpm"]
     np.testing.assert_array_equal(v[:, 0], src[::ENGINE_EVERY, COL["engine_speed_rpm"]])
+
+
+def _chunks(path: Path, entity: str) -> list:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return [c for c in RrdReader(path).stream() if c.entity_path == entity and not c.is_static]
+
+
+def _stats(path: Path) -> str:
+    r = subprocess.run([_rerun_executable(), "rrd", "stats", str(path)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    return r.stdout
+
+
+def test_the_closed_rrd_is_compacted_and_keeps_every_value(tmp_path, monkeypatch):
+    """While the run goes, the sink sends every FLUSH_S (one chunk per entity and send: `rerun rrd stats` calls
+    that unoptimised); once closed, the file is replaced by its compaction, with the same samples."""
+    path = tmp_path / "run.rrd"
+    sink = RerunSink("compact", path)
+    src = feed(sink, 20.0)
+    sink._rec.flush(timeout_sec=10.0)
+    streamed = len(_chunks(path, "/engine/engine_speed_rpm"))
+    assert streamed >= 20.0 / FLUSH_S - 1           # sent while running, not only at close
+    written = tmp_path / "written.rrd"
+    monkeypatch.setattr(RerunSink, "_optimize", lambda self: None)   # the same run's file as written, for comparison
+    raw = RerunSink("compact", written)
+    feed(raw, 20.0)
+    raw.close()
+    monkeypatch.undo()
+    assert "may be unoptimized" in _stats(written)
+    sink.close()
+    assert rerun_sink.optimizing_path(path).exists() or sink.stats["optimized"]   # visible to a download at once
+    assert sink.wait_optimized(60.0) and rerun_sink.wait_final(path, 1.0)
+    st = sink.stats
+    assert st["errors"] == 0 and st["optimize_s"] is not None, st
+    assert not rerun_sink.optimizing_path(path).exists()
+    verify(path)
+    assert "may be unoptimized" not in _stats(path)
+    assert len(_chunks(path, "/engine/engine_speed_rpm")) < streamed
+    series, _, _ = read_rrd(path)
+    t, v = series["/engine/engine_speed_rpm"]
+    keep = np.searchsorted(np.rint(src[:, 0] * 1e9).astype(np.int64), t)
+    assert len(t) == 20.0 * DEFAULT_RATES_HZ["engine"]
+    np.testing.assert_array_equal(v[:, 0], src[keep, COL["engine_speed_rpm"]])
+
+
+def test_a_failed_compaction_keeps_the_written_file(tmp_path, monkeypatch):
+    path = tmp_path / "run.rrd"
+    sink = RerunSink("keep", path)
+    feed(sink, 3.0)
+    monkeypatch.setattr(rerun_sink, "_rerun_executable", lambda: "/nonexistent/rerun")
+    sink.close()
+    assert sink.wait_optimized(30.0) is False
+    st = sink.stats
+    assert st["errors"] == 1 and "optimize" in st["first_error"], st
+    assert not rerun_sink.optimizing_path(path).exists()
+    verify(path)
