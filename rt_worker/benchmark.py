@@ -10,7 +10,7 @@
   up (its start pre-roll compiles the whole inlined step) and run its first `advance(1)`.
 - cache_hit / first_tick_cached_s (set-up + first advance): a second subprocess with that same
   NUMBA_CACHE_DIR; `cache_hit` is
-  true when `run_ticks.stats.cache_hits` is non-empty there.
+  true when `run_paced.stats.cache_hits` is non-empty there.
 
 rt_worker/__init__.py keys NUMBA_CACHE_DIR on a hash of the package's sources unless it is already set;
 the subprocesses set it, so they neither use nor disturb the user's cache.
@@ -41,7 +41,8 @@ s = sim.Simulation(scenario.load(sys.argv[1]), duration_s=1.0)
 t2 = time.perf_counter()
 s.advance(1)
 t3 = time.perf_counter()
-st = sim.run_ticks.stats
+from rt_worker.worker import paced
+st = paced.run_paced.stats
 print(json.dumps({"import_s": t1 - t0, "setup_s": t2 - t1, "first_advance_s": t3 - t2,
                   "cache_hits": sum(st.cache_hits.values()), "cache_misses": sum(st.cache_misses.values()),
                   "numba_cache_dir": os.environ.get("NUMBA_CACHE_DIR")}))

@@ -86,8 +86,8 @@ def _pre_roll(s, dt, prog, tick0: int):
 
 
 def settle(s, dt: float, v0: float, w_wheel: float) -> None:
-    """Bring the Simulation s (states from its first guess) to its start equilibrium (its `ticks`, sim.run_ticks),
-    dt its tick. Sets s.start_halfshaft_nm, the static half-shaft torque sum it settled at."""
+    """Bring the Simulation s (states from its first guess) to its start equilibrium (its `ticks`: whole ticks,
+    unpaced), dt its tick. Sets s.start_halfshaft_nm, the static half-shaft torque sum it settled at."""
     prog = s.prog
     tick, s.start_halfshaft_nm = _pre_roll(s, dt, frozen(prog, w_wheel if not prog.hold_output else
                                           float(np.interp(0.0, prog.wheel_t, prog.wheel_v))), 0)

@@ -1,7 +1,7 @@
 """LLVM-level inlining of the package's numba helpers (issue 14, compile time).
 
 The tick's ~100 helpers used to be `@njit(inline="always")`: numba inlined their IR into every entry point, so
-each entry point (sim.run_ticks, worker/paced.py run_paced, the tick halves, bench_serve) re-typed and re-lowered
+each entry point (the batch loop, worker/paced.py run_paced, the tick halves, bench_serve) re-typed and re-lowered
 the whole model as one giant function: 92 % of a 338 s cold compile was numba's front end. Called instead
 (no `inline`), each helper is typed and lowered once, but LLVM's cost model leaves the big callees as calls that
 take the parameter namedtuples flattened, and the tick ran ~1.8x slower.

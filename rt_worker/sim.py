@@ -1,10 +1,10 @@
 """The headless run (`til sim`): scenario -> model side + CAN link + SimulatedBench, ticked at 250 us.
 
-`run_ticks` is the one loop body for every clock: batch runs call it for many ticks at once, the
-real-time worker's compiled loop (worker/paced.py) ticks the same halves, and a bench adapter or clock that
-steps in Python calls it for one part of one tick (PART_*). It allocates nothing, and the trace row and the
-summary accumulators are filled inside it at the full tick rate (so nothing is aliased away by the
-recording rate).
+The tick (model half, bench, finish half below) runs in one compiled loop for every clock, worker/paced.py's
+`run_paced`: paced by the real-time worker, unpaced for batch runs (`Simulation.ticks`), one part of one tick at a
+time for a bench adapter or clock that steps in Python (`Simulation.tick_part`). It allocates nothing, and the
+trace row and the summary accumulators are filled inside it at the full tick rate (so nothing is aliased away by
+the recording rate).
 
 Order within a tick: model half -> ECU frames to the TCU -> bench -> TCU frames to the ECU -> the model's
 trace channels, accumulators and limit check (finish half). Stepped in Python, the worker carries the frames
@@ -20,7 +20,6 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit
 
 from rt_worker import equilibrium, safety
 from rt_worker.analysis import driveline_validity as dv
@@ -220,35 +219,9 @@ def inprocess_bench(bp, ps, can_e, can_t, b, tick, row, can):
 
 NO_NRT = {"cache": True, "_nrt": False, "no_cfunc_wrapper": True}
 
-# run_ticks' part: the whole tick n times, or one part of one tick for a caller that steps in Python between them
+# the part of a tick worker/paced.py's run_paced runs: the whole tick (as many as asked), or one part of one tick
+# for a caller that steps in Python between them (Simulation.tick_part)
 PART_ALL, PART_MODEL, PART_BENCH, PART_FINISH = 0, 1, 2, 3
-
-
-@njit(**NO_NRT)
-def run_ticks(mp, ms, prog, bp, ps, sp, st, can_e, can_t, b, tick0, n, decim, trace, row0, row, part):
-    """Advance up to n ticks from tick0; every `decim`-th tick goes into trace[row0 + k]. Stops early once a
-    safe stop has brought the bench to (measured) rest. Returns (ticks run, rows written).
-
-    part != PART_ALL: only that part of tick tick0 (n = 1): the model half, the in-process bench without the CAN
-    link model, or the finish half (the bench has filled b.meas and the bench channels of row) with the row
-    recorded as for decim = 1. Each part is written once here, so the tick compiles once for every caller."""
-    rows = 0
-    for i in range(n):
-        tick = tick0 + i
-        if part == PART_ALL or part == PART_MODEL:
-            model_half(mp, ms, prog, sp, st, tick, b)
-        if part == PART_ALL or part == PART_BENCH:
-            inprocess_bench(bp, ps, can_e, can_t, b, tick, row, part == PART_ALL)
-        if part == PART_MODEL or part == PART_BENCH:
-            return 1, 0
-        finish_half(ms, sp, st, b, tick, row)
-        if tick % decim == 0 and row0 + rows < trace.shape[0]:
-            for c in range(row.shape[0]):
-                trace[row0 + rows, c] = row[c]
-            rows += 1
-        if st.s[safety.S_DONE] != 0.0:
-            return i + 1, rows
-    return n, rows
 
 
 @dataclass
@@ -259,8 +232,23 @@ class SimResult:
     cycle: object | None
 
 
+class _Loop(NamedTuple):
+    """run_paced's arguments besides the run's state, for its unpaced and part-of-a-tick calls: a one-row ring,
+    no commands, no link (worker/paced.py)."""
+    ctl: np.ndarray
+    ring: np.ndarray
+    can_ring: np.ndarray
+    cmds: np.ndarray
+    lat: np.ndarray
+    lat_bins: np.ndarray
+    work_bins: np.ndarray
+    ts: np.ndarray
+    link: tuple
+    rx: tuple
+
+
 class Simulation:
-    """One scenario, set up and ready to tick (batch here; the RT worker drives run_ticks itself)."""
+    """One scenario, set up and ready to tick (batch here; the RT worker runs worker/paced.py's loop on it)."""
 
     def __init__(self, sc: Scenario, cycle_override: str | None = None, duration_s: float | None = None,
                  record_rate_hz: float | None = None, params: ParameterSet | None = None, settle: bool = True):
@@ -287,6 +275,7 @@ class Simulation:
         self.trace = np.zeros((self.n_ticks // self.decim + 1, N_CHANNELS))
         self.rows = 0
         self.tick = 0
+        self._loop_args: _Loop | None = None
         if settle:
             self._initial_state()
 
@@ -323,13 +312,46 @@ class Simulation:
         self.buf.acc[A_LAST_GEAR] = self.ps.tcu[tcu.S_GEAR]
         self.e0 = plant.stored_energy(bp, self.ps)
 
-    def ticks(self, tick0: int, n: int, decim: int, trace: np.ndarray, row0: int, part: int = PART_ALL,
-              safety_params=None, prog=None):
-        """run_ticks on this run's state (its safety limits and program unless given)."""
-        prog = self.prog if prog is None else prog
-        sp = self.safety if safety_params is None else safety_params
-        return run_ticks(self.params.model, self.ms, prog, self.params.bench, self.ps, sp, self.safety_state,
-                         self.can_e, self.can_t, self.buf, tick0, n, decim, trace, row0, self.row, part)
+    def _loop(self) -> _Loop:
+        if self._loop_args is None:
+            from rt_worker.worker import clock, handover, paced  # (paced compiles this module's halves)
+
+            n_can = len(self.buf.ecu_tx) + len(self.buf.tcu_tx)
+            bins = np.zeros(clock.N_BINS + 1, dtype=np.int64)
+            self._loop_args = _Loop(paced.make_ctl(-1, 0), np.zeros((1, N_CHANNELS)), np.zeros((1, n_can)),
+                                    np.zeros((1, 3)), np.zeros(paced.N_LAT, dtype=np.int64), bins, bins.copy(),
+                                    np.zeros(2, dtype=np.int64), paced.make_link(), handover.make(self.buf.ecu_rx))
+        return self._loop_args
+
+    def _run(self, tick0: int, n: int, decim: int, trace, row0: int, part: int, ring, safety_params, prog) -> int:
+        from rt_worker.worker import paced
+
+        lp = self._loop()
+        ctl = lp.ctl
+        ctl[paced.C_TICK], ctl[paced.C_ROWS], ctl[paced.C_STOP_AT], ctl[paced.C_PART] = tick0, row0, tick0 + n, part
+        ctl[paced.C_LIMIT_TICK] = np.iinfo(np.int64).max   # a batch run's stop has no wall-clock limit
+        return paced.run_paced(self.params.model, self.ms, self.prog if prog is None else prog, self.params.bench,
+                               self.ps, self.safety if safety_params is None else safety_params, self.safety_state,
+                               self.can_e, self.can_t, self.buf, decim, trace, self.row,
+                               lp.ring if ring is None else ring, lp.can_ring, ctl, lp.cmds, lp.lat, lp.lat_bins,
+                               lp.work_bins, lp.ts, 0, *lp.link, *lp.rx)
+
+    def ticks(self, tick0: int, n: int, decim: int, trace: np.ndarray, row0: int, safety_params=None,
+              prog=None) -> tuple[int, int]:
+        """Up to n whole ticks from tick0, unpaced; every `decim`-th tick goes into trace[row0 + k]. Stops early
+        once a safe stop has brought the bench to (measured) rest. Returns (ticks run, rows written). Its safety
+        limits and program unless given (the start pre-roll's)."""
+        if n <= 0:
+            return 0, 0
+        tick = self._run(tick0, n, decim, trace, row0, PART_ALL, None, safety_params, prog)
+        from rt_worker.worker import paced
+
+        return tick - tick0, int(self._loop().ctl[paced.C_ROWS]) - row0
+
+    def tick_part(self, part: int, tick: int, ring: np.ndarray | None = None) -> None:
+        """One part of tick `tick` (PART_MODEL, PART_BENCH: the plant without the CAN link model, PART_FINISH:
+        the row then goes into ring[tick % len(ring)])."""
+        self._run(tick, 1, 1, self.trace, 0, part, ring, None, None)
 
     def advance(self, n: int) -> None:
         n = min(n, self.n_ticks - self.tick)

@@ -129,6 +129,6 @@ def test_a_nonfinite_measurement_starts_the_fast_stop_in_its_tick():
     s.advance(400)
     assert s.safety_state.s[safety.S_ACTIVE] == 0.0
     s.buf.meas[bi.M_OUT_TORQUE_L] = np.nan       # the bench's answer of this tick
-    s.ticks(s.tick, 1, 1, np.zeros((1, len(s.row))), 0, sim.PART_FINISH)
+    s.tick_part(sim.PART_FINISH, s.tick)
     assert s.safety_state.s[safety.S_ACTIVE] == 1.0 and s.safety_state.s[safety.S_REASON] == safety.R_NONFINITE
     assert safety.REASONS[safety.R_NONFINITE] == "nonfinite"

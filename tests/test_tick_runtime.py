@@ -8,10 +8,10 @@ import pytest
 from numba import njit
 from numba.core.errors import NumbaError
 
-from rt_worker import jit, sim
+from rt_worker import jit
 from rt_worker.worker import bench_serve, paced, wire
 
-ENTRY_POINTS = [sim.run_ticks, bench_serve.serve_ticks,
+ENTRY_POINTS = [bench_serve.serve_ticks,
                 paced.run_paced, paced.empty_loop, wire.pack_request, wire.parse_reply, wire.parse_request,
                 wire.pack_reply, wire.udp_send, wire.udp_recv, wire.udp_recvfrom, wire.udp_sendto]
 
@@ -59,7 +59,7 @@ def compiled_ticks():
         ep.run()
 
 
-@pytest.mark.parametrize("fn", [sim.run_ticks, paced.run_paced, bench_serve.serve_ticks],
+@pytest.mark.parametrize("fn", [paced.run_paced, bench_serve.serve_ticks],
                          ids=lambda f: f.py_func.__name__)
 def test_the_tick_is_one_function_every_helper_inlined_by_llvm(compiled_ticks, fn):
     """rt_worker/jit.py: the helpers are compiled once each and LLVM inlines them (alwaysinline) into every entry

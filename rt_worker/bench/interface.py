@@ -43,13 +43,13 @@ class Bench(ABC):
       connect(s, can)   at load: set the bench up for Simulation s (a remote bench: handshake and init);
                         `can` is the ECU's bus, which a TCU on the bench side must share
       warm_up()         at start, before the first paced tick: a remote bench proves it answers in time
-      exchange(...)     every tick, between the model half and the finish half (the tick order of sim.run_ticks)
+      exchange(...)     every tick, between the model half and the finish half (the tick order of sim.py)
       end()             after the last tick (the closing safe stop included): the bench's own report
       close()           always, also after a failed load
 
     Class attributes the loop reads:
       in_process_plant  True only for this process's compiled SimulatedBench (s.params.bench, s.ps): the batch
-                        clock then runs whole blocks of the til-sim step (sim.run_ticks) without calling exchange
+                        clock then runs whole blocks of the til-sim step (the compiled loop) without calling exchange
       remote_tcu        True: the TCU lives with the bench, so the ECU's CAN bus must leave this process
                         (not python-can's `virtual`); False: the adapter runs the TCU's CAN node itself
       compiled_link     True: the adapter speaks docs/bench-protocol.md, so the real-time clock runs the

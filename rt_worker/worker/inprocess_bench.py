@@ -1,6 +1,6 @@
 """The `inprocess` bench adapter: this process's SimulatedBench (bench/plant.py) and the TCU's CAN node.
 
-Its tick is the til-sim step's bench part (sim.run_ticks' PART_BENCH) between the TCU node's receive and send; on
+Its tick is the til-sim step's bench part (sim.PART_BENCH) between the TCU node's receive and send; on
 the batch clock and in the compiled real-time loop the runner does not call it: those run the plant themselves
 (in_process_plant).
 """
@@ -25,7 +25,7 @@ class InProcessBench(Bench):
 
     def exchange(self, tick: int, b, row) -> bool:
         self.tcu.receive_into(b.tcu_rx)
-        self.s.ticks(tick, 1, 1, self.s.trace, 0, sim.PART_BENCH)   # (b, row: the run's s.buf, s.row)
+        self.s.tick_part(sim.PART_BENCH, tick)   # (b, row: the run's s.buf, s.row)
         self.tcu.send_due(tick, b.tcu_tx)
         return True
 

@@ -1,9 +1,13 @@
-"""The real-time loop in compiled code (issue 14): pacing, commands, watchdog, the tick, the trace and CAN rings.
+"""The run's loop in compiled code (issue 14): pacing, commands, watchdog, the tick, the trace and CAN rings.
 
-`run_paced` is `sim.run_ticks`'s tick (the same inlined halves, the in-loop CAN link model) inside a busy-wait on
-CLOCK_MONOTONIC read in compiled code, with the GIL released: nothing in it allocates, logs, takes the GIL or
-waits on Python. It talks to the Python side (worker/runner.py's service thread, on the other core) only through
-arrays both can see:
+`run_paced` is the one compiled loop of the product: the tick (sim.py's halves, the in-loop CAN link model or the
+bench's UDP link) inside a busy-wait on CLOCK_MONOTONIC read in compiled code, with the GIL released: nothing in it
+allocates, logs, takes the GIL or waits on Python. Unpaced (period_ns <= 0) it is the batch loop of `til sim`,
+the calibration and the worker's batch clock (sim.Simulation.ticks); one part of one tick at a time (C_PART) it
+serves the clocks and bench adapters that step in Python (sim.Simulation.tick_part).
+
+Paced, it talks to the Python side (worker/runner.py's service thread, on the other core) only through arrays
+both can see:
 - `ctl` (int64, C_*): counters and flags each side writes its own slots of (x86 keeps stores in order, and the
   loop re-reads every slot after each clock call, an opaque external call, so a write from the other thread is
   seen within a tick);
@@ -15,7 +19,8 @@ arrays both can see:
   far the loop has written;
 - `lat` / `lat_bins` / `work_bins`: the lateness and work histograms (clock.Lateness reads them).
 The loop returns (C_EXIT) at the scenario's end tick (the runner takes the summary there and re-enters it with
-the closing stop begun), at rest after a stop, when a stop overruns its time limit, or when told to quit.
+the closing stop begun), at rest after a stop, when a stop overruns its time limit, when told to quit, or at
+ctl[C_STOP_AT] ticks (a batch block).
 """
 
 from __future__ import annotations
@@ -64,9 +69,11 @@ C_NEXT_NS = 11        # loop: the next tick's deadline (kept across returns, so 
 C_END_SEEN = 12       # loop: 1 once the end tick was returned at
 C_STOP_TICK = 13      # loop: ticks done when a safe stop was first seen running (0 = none yet)
 C_CMD_TICK = 14       # loop: the tick that applied the last command
-N_CTL = 15
+C_STOP_AT = 15        # caller: return once this many ticks are done (< 0: never; batch blocks)
+C_PART = 16           # caller: sim.PART_ALL, or one part of tick C_TICK for a caller that steps in Python
+N_CTL = 17
 
-X_RUNNING, X_END, X_DONE, X_LIMIT, X_QUIT = 0, 1, 2, 3, 4
+X_RUNNING, X_END, X_DONE, X_LIMIT, X_QUIT, X_PAUSE = 0, 1, 2, 3, 4, 5
 
 # command rows: (kind, a, b)
 CMD_STOP = 1.0        # a = safety.R_* reason
@@ -187,40 +194,57 @@ def _exchange(lk, session, mac, scratch, outb, inb, reply, b, row, tick, ts):
 @njit(nogil=True, **sim.NO_NRT)
 def run_paced(mp, ms, prog, bp, ps, sp, st, can_e, can_t, b, decim, trace, row, ring, can_ring, ctl, cmds, lat,
               lat_bins, work_bins, ts, period_ns, lk, session, mac, scratch, outb, inb, reply, rx_seq, rx):
-    """Tick on the schedule ctl[C_NEXT_NS] + k * period_ns from tick ctl[C_TICK] until an exit (C_EXIT). The bench
-    is this process's plant (lk[LK_FD] < 0: the in-loop CAN link model carries the TCU's frames) or the UDP link
-    (the TCU is on the bench's side: the service thread hands its CAN signals over through rx_seq/rx,
-    worker/handover.py)."""
+    """The run's ticks from tick ctl[C_TICK] until an exit (C_EXIT): paced on the schedule ctl[C_NEXT_NS] +
+    k * period_ns, or with period_ns <= 0 as fast as it goes (batch, `til sim`, the calibration: sim.Simulation's
+    `ticks`). The bench is this process's plant (lk[LK_FD] < 0: the in-loop CAN link model carries the TCU's
+    frames) or the UDP link (the TCU is on the bench's side: the service thread hands its CAN signals over
+    through rx_seq/rx, worker/handover.py).
+
+    ctl[C_PART] != sim.PART_ALL: only that part of tick ctl[C_TICK] (the model half, the in-process bench without
+    the CAN link model, or the finish half with its row into ring), then return: a clock or bench adapter that
+    steps in Python calls the parts around its own I/O (worker/runner.py). Every caller runs this one function,
+    so the tick compiles once."""
     ss = st.s
     udp = lk[LK_FD] >= 0
+    paced = period_ns > 0
+    part = ctl[C_PART]
+    whole = part == sim.PART_ALL
     n_ecu = b.ecu_tx.shape[0]
     n_tcu = b.tcu_tx.shape[0]
     nxt = ctl[C_NEXT_NS]
-    if nxt == 0:
+    if paced and nxt == 0:
         nxt = now_ns(ts)
     tick = ctl[C_TICK]
     ctl[C_EXIT] = X_RUNNING
     while True:
-        now = _pace(nxt, ts, lat, lat_bins, period_ns)
-        nxt += period_ns
-        # before the step (runner._before_step's order): commands, watchdog
-        _apply_commands(ctl, cmds, st, ms, tick)
-        if ctl[C_WATCHDOG_NS] > 0 and ss[safety.S_ACTIVE] == 0.0 and now - ctl[C_HEARTBEAT_NS] > ctl[C_WATCHDOG_NS]:
-            safety.begin(st, safety.R_WATCHDOG)
-        # the tick, as sim.run_ticks
-        sim.model_half(mp, ms, prog, sp, st, tick, b)
-        if not udp:
-            sim.inprocess_bench(bp, ps, can_e, can_t, b, tick, row, True)
-        elif lk[LK_FAILED] == 0:   # a dead link is not waited on: the drives' communication-loss reaction acts
+        now = 0
+        if paced:
+            now = _pace(nxt, ts, lat, lat_bins, period_ns)
+            nxt += period_ns
+        if whole:   # before the step (runner._before_step's order): commands, watchdog
+            _apply_commands(ctl, cmds, st, ms, tick)
+            if ctl[C_WATCHDOG_NS] > 0 and ss[safety.S_ACTIVE] == 0.0 and \
+                    now - ctl[C_HEARTBEAT_NS] > ctl[C_WATCHDOG_NS]:
+                safety.begin(st, safety.R_WATCHDOG)
+        # the tick (sim.py's module doc gives the order)
+        if whole or part == sim.PART_MODEL:
+            sim.model_half(mp, ms, prog, sp, st, tick, b)
+        if (whole or part == sim.PART_BENCH) and not udp:
+            sim.inprocess_bench(bp, ps, can_e, can_t, b, tick, row, whole)
+        elif whole and lk[LK_FAILED] == 0:   # a dead link is not waited on: the drives' communication-loss reaction
             _exchange(lk, session, mac, scratch, outb, inb, reply, b, row, tick, ts)
             if lk[LK_FAILED] != 0:
                 safety.fault(st)
+        if part == sim.PART_MODEL or part == sim.PART_BENCH:
+            return tick
         sim.finish_half(ms, sp, st, b, tick, row)
         if udp:
             handover.take(rx_seq, rx, b.ecu_rx)
         r = tick % ring.shape[0]
         for c in range(row.shape[0]):
             ring[r, c] = row[c]
+        if not whole:   # PART_FINISH: the caller records and publishes
+            return tick
         for c in range(n_ecu):
             can_ring[r, c] = b.ecu_tx[c]
         for c in range(n_tcu):
@@ -233,10 +257,11 @@ def run_paced(mp, ms, prog, bp, ps, sp, st, can_e, can_t, b, decim, trace, row, 
         tick += 1
         ctl[C_TICK] = tick
         ctl[C_RING_TICK] = tick
-        work = now_ns(ts) - now
-        work_bins[_bin(work)] += 1
-        if work > lat[L_WORK_MAX_NS]:
-            lat[L_WORK_MAX_NS] = work
+        if paced:
+            work = now_ns(ts) - now
+            work_bins[_bin(work)] += 1
+            if work > lat[L_WORK_MAX_NS]:
+                lat[L_WORK_MAX_NS] = work
         # after the step
         if ss[safety.S_ACTIVE] != 0.0 and ctl[C_STOP_TICK] == 0:
             ctl[C_STOP_TICK] = tick
@@ -249,6 +274,8 @@ def run_paced(mp, ms, prog, bp, ps, sp, st, can_e, can_t, b, decim, trace, row, 
             ctl[C_EXIT] = X_LIMIT
         elif ctl[C_QUIT] != 0:
             ctl[C_EXIT] = X_QUIT
+        elif tick == ctl[C_STOP_AT]:
+            ctl[C_EXIT] = X_PAUSE
         if ctl[C_EXIT] != X_RUNNING:
             ctl[C_NEXT_NS] = nxt
             return tick
@@ -271,4 +298,5 @@ def make_ctl(end_tick: int, limit_tick: int) -> np.ndarray:
     ctl = np.zeros(N_CTL, dtype=np.int64)
     ctl[C_END_TICK] = end_tick
     ctl[C_LIMIT_TICK] = limit_tick
+    ctl[C_STOP_AT] = -1
     return ctl

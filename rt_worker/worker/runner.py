@@ -8,22 +8,22 @@ faulted (the bench link failed, or an error in the loop).
 
 Clocks:
 - `realtime` with the in-process plant (an adapter with in_process_plant): the compiled loop (worker/paced.py)
-  on a pinned core, GIL released: pace -> commands -> watchdog -> sim.run_ticks's tick (the in-loop CAN link
+  on a pinned core, GIL released: pace -> commands -> watchdog -> the tick (sim.py's halves, the in-loop CAN link
   model) -> trace and CAN rings. This thread serves the rings meanwhile (worker/service.py): the backend's
   commands in, blocks, CAN frames (replayed through python-can from the ring), trips, timing and state events out.
 - `realtime` with a bench that speaks the wire protocol (compiled_link: the `udp` adapter): the same compiled
   loop with the bench exchange in it (worker/wire.py) instead of the plant; the ECU's frames leave through the
   CAN ring and python-can, the remote TCU's come back decoded through an rx slot (service thread).
-- `realtime` with any other bench: the loop per tick, in Python around the parts of sim.run_ticks' tick: pace
-  -> commands -> watchdog -> model half -> ECU CAN frames -> bench exchange (the adapter: bench/interface.py) ->
-  finish half -> ECU CAN frames back -> trace ring, block publish, events.
+- `realtime` with any other bench: the loop per tick, in Python around the parts of the tick
+  (sim.Simulation.tick_part): pace -> commands -> watchdog -> model half -> ECU CAN frames -> bench exchange
+  (the adapter: bench/interface.py) -> finish half -> ECU CAN frames back -> trace ring, block publish, events.
 - `stepped`: the same loop without pacing (the real-time path at full speed: python-can, a command poll
   every tick).
 - `batch`: as fast as possible. With the in-process plant (an adapter with in_process_plant), a block of
-  ticks at a time in `sim.run_ticks`, the very step `til sim` runs (the CAN link is its cantools-exact model,
-  which the python-can nodes are tested bit-identical to, so no frames go on a bus); commands and the watchdog
-  are seen between blocks (25 ms of simulated time). With any other bench `batch` is `stepped` (the bench
-  answers tick by tick).
+  ticks at a time in the compiled loop unpaced (sim.Simulation.ticks), the very step `til sim` runs (the CAN
+  link is its cantools-exact model, which the python-can nodes are tested bit-identical to, so no frames go on a
+  bus); commands and the watchdog are seen between blocks (25 ms of simulated time). With any other bench
+  `batch` is `stepped` (the bench answers tick by tick).
 
 The bench is an adapter chosen by name (worker/bench_adapters.py); the loop only calls its interface.
 """
@@ -131,7 +131,7 @@ class WorkerRun:
     def _warm(self) -> None:
         """Compile (or load from the cache) the tick functions on scratch copies, so tick 0 is on time."""
         s = self.s
-        # (sim.run_ticks, whole ticks or their parts, is compiled: the Simulation's start pre-roll ran it)
+        # (run_paced unpaced, whole ticks or their parts, is compiled: the Simulation's start pre-roll ran it)
         ms, ps, b, st = (copy.deepcopy(x) for x in (s.ms, s.ps, s.buf, s.safety_state))
         row = np.zeros_like(s.row)
         if self._paced:
@@ -278,10 +278,10 @@ class WorkerRun:
         try:
             for _ in range(self._teardown_ticks()):
                 tick = s.tick
-                s.ticks(tick, 1, 1, self.ring, 0, sim.PART_MODEL)
+                s.tick_part(sim.PART_MODEL, tick)
                 if not self.bench.link_failed:
                     self.bench.exchange(tick, s.buf, s.row)
-                s.ticks(tick, 1, 1, self.ring, tick % BLOCK_TICKS, sim.PART_FINISH)
+                s.tick_part(sim.PART_FINISH, tick, self.ring)
                 s.tick = tick + 1
                 if st.s[safety.S_DONE] or self._link_lost_at_rest():
                     return
@@ -308,7 +308,7 @@ class WorkerRun:
                 lat.add(started - next_ns)
                 next_ns += PERIOD_NS
             self._before_step(tick, n_end, poll, heartbeat, watchdog_ns)
-            s.ticks(tick, 1, 1, ring, 0, sim.PART_MODEL)
+            s.tick_part(sim.PART_MODEL, tick)
             ecu.send_due(tick, b.ecu_tx)
             k = tick % BLOCK_TICKS
             # a dead link is not waited on: the drives' own communication-loss reaction takes over
@@ -317,7 +317,7 @@ class WorkerRun:
             if not failed:
                 bench.exchange(tick, b, row)
                 failed = bench.link_failed
-            s.ticks(tick, 1, 1, ring, k, sim.PART_FINISH)
+            s.tick_part(sim.PART_FINISH, tick, ring)
             if failed and self.fault is None:
                 self.fault = f"bench link: {bench.failure}"
                 safety.fault(st)
@@ -377,7 +377,7 @@ class WorkerRun:
         return int((TEARDOWN_LIMIT_S + safety.ramp_time_s(s.safety, s.safety_state, s.buf.meas)) / sim.DT)
 
     def _loop_blocks(self, poll, heartbeat) -> None:
-        """The batch clock with the in-process bench: sim.run_ticks a block at a time (see the docstring)."""
+        """The batch clock with the in-process bench: the compiled loop unpaced, a block at a time (module doc)."""
         s = self.s
         ring, pub = self.ring, self.publisher
         n_end, decim, ss = s.n_ticks, s.decim, s.safety_state.s

@@ -14,7 +14,8 @@ loads it instead of compiling it again (on this 2-core machine the cold `til war
 rt_worker/jit.py's single optimisation pipeline, ~28 s).
 
 Entry points (each runs the product's own set-up code, on scratch state, nothing is kept):
-- sim: `sim.Simulation` (its start pre-roll runs `sim.run_ticks`, the whole inlined step) and its summary,
+- sim: `sim.Simulation` (its start pre-roll runs worker/paced.py's `run_paced` unpaced: the one compiled loop,
+  the whole inlined step) and its summary,
   for the FTP-75 scenario and for a pedal profile (calibration's warm-up scenario);
 - worker: `WorkerRun._warm` on the realtime clock (the compiled real-time loop, the safe stop);
 - bench server: its compiled tick loop (worker/bench_serve.py `serve_ticks`), as an init sets it up.
@@ -55,7 +56,7 @@ def _worker() -> None:
     from rt_worker.worker.runner import WorkerRun
 
     # the realtime clock's _warm: the compiled real-time loop (worker/paced.py); the other clocks and benches run
-    # sim.run_ticks (whole ticks, or the parts of one), the sim entry point's
+    # the same run_paced unpaced (whole ticks, or the parts of one), compiled by the sim entry point
     WorkerRun(scenario.load(SCENARIO), clock="realtime", bench="inprocess", duration_s=1.0).close()
 
 
@@ -78,7 +79,7 @@ def _bench_server() -> None:
 
 
 def _bench_side() -> None:
-    """The bench's side of the compile, for a second process: the plant step first (sim.bench_step: run_ticks and
+    """The bench's side of the compile, for a second process: the plant step first (sim.bench_step: run_paced and
     the bench server inline it), then the worker's UDP exchange (paced._exchange: run_paced inlines it), then the
     bench server's loop. Prints the number of numba compiles it did."""
     import numpy as np
@@ -119,16 +120,14 @@ class _BenchSide:
 
 
 def _sim_dispatchers() -> list:
-    from rt_worker import sim
+    from rt_worker.worker import paced
 
-    return [sim.run_ticks]
+    return [paced.run_paced]
 
 
 def _worker_dispatchers() -> list:
     from rt_worker import safety
-    from rt_worker.worker import paced
-
-    return [paced.run_paced, safety.begin]
+    return [safety.begin]
 
 
 def _bench_server_dispatchers() -> list:
@@ -138,7 +137,8 @@ def _bench_server_dispatchers() -> list:
 
 
 ENTRY_POINTS = (
-    EntryPoint("sim", "til sim, batch runs, calibration (sim.run_ticks)", _sim, _sim_dispatchers),
+    EntryPoint("sim", "the compiled loop (worker/paced.py) for til sim, batch runs, calibration", _sim,
+               _sim_dispatchers),
     EntryPoint("worker", "the real-time worker's compiled loop (worker/paced.py)", _worker,
                _worker_dispatchers),
     EntryPoint("bench-server", "the UDP bench server's tick loop (worker/bench_serve.py)", _bench_server,
