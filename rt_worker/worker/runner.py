@@ -60,11 +60,15 @@ class StateMachine:
         self.events: list[dict] = []
         self.on_event = on_event
 
-    def to(self, new: str, reason: str, sim_time_s: float | None = None) -> dict:
+    def to(self, new: str, reason: str, sim_time_s: float | None = None, *, new_run: bool = False) -> dict:
+        """new_run: the change that loads a run begins that run's own log (`events`, seq from 0, from "idle"):
+        nothing of the run before it (its end state, its events) is part of the new run's record."""
         if new not in ALLOWED[self.state]:
             raise RuntimeError(f"cannot go from {self.state} to {new} ({reason})")
-        ev = {"type": "state", "seq": len(self.events), "from": self.state, "to": new, "reason": reason,
-              "wall_time": time.time(), "sim_time_s": sim_time_s}
+        if new_run:
+            self.events = []
+        ev = {"type": "state", "seq": len(self.events), "from": "idle" if new_run else self.state, "to": new,
+              "reason": reason, "wall_time": time.time(), "sim_time_s": sim_time_s}
         self.state = new
         self.events.append(ev)
         if self.on_event:
@@ -87,7 +91,6 @@ class WorkerRun:
         # the compiled loop (worker/paced.py): the in-process plant, or a bench link it runs itself
         self._paced = clock == "realtime" and (self.bench.in_process_plant or self.bench.compiled_link)
         self.sm = machine or StateMachine()
-        self._ev0 = len(self.sm.events)
         self.publisher = publisher
         self.watchdog_s = watchdog_s
         self.ecu = None
@@ -96,7 +99,7 @@ class WorkerRun:
         except BaseException:
             self.close()
             raise
-        self.sm.to("ready", f"scenario '{sc.name}' loaded, {clock} clock, {bench} bench")
+        self.sm.to("ready", f"scenario '{sc.name}' loaded, {clock} clock, {bench} bench", new_run=True)
 
     def _load(self, sc, duration_s: float | None, can: BusConfig | None) -> None:
         self.s = sim.Simulation(sc, duration_s=duration_s)
@@ -243,7 +246,7 @@ class WorkerRun:
             return self.summary()
         except Exception as e:  # noqa: BLE001 - a summary that cannot be made must not take the worker down
             return {"scenario": self.s.scenario.name, "state": self.sm.state, "summary_error": str(e),
-                    "events": self.sm.events[self._ev0:]}
+                    "events": list(self.sm.events)}
 
     def _run_loop(self, poll, heartbeat) -> None:
         self.sm.to("running", "start")
@@ -411,7 +414,7 @@ class WorkerRun:
         out["state"] = self.sm.state
         out["clock"] = self.clock
         out["bench"] = self.bench_kind
-        out["events"] = self.sm.events[self._ev0:]
+        out["events"] = list(self.sm.events)
         out["timing"] = self.lateness.summary() if self.clock == "realtime" else {"ticks": s.tick}
         out["realtime_setup"] = self.setup_notes
         out["can"] = {"ecu": self.ecu.stats, "tcu": self.bench.tcu_stats, "bus": str(self.can_config)}

@@ -94,6 +94,25 @@ def test_batch_ftp75_gives_the_til_sim_summary_and_a_complete_archive(backend, r
     rerun_ok("rrd", "verify", str(mcap.with_suffix(".rrd")))
 
 
+def test_each_runs_archived_events_are_its_own(backend):
+    """Two runs one after the other on the same worker: the second run's archive (and summary) begins with its
+    own load, from idle at seq 0, and holds nothing of the first (its end state, its run id, its seq)."""
+    c = backend.client()
+    ids = []
+    for _ in range(2):
+        r = c.post("/api/runs", json={"scenario": "ftp75", "clock": "batch", "duration_s": 1})
+        assert r.status_code == 201, r.text
+        ids.append(r.json()["id"])
+        assert backend.wait_run(ids[-1], timeout_s=900)["state"] == "finished"
+    for run_id in ids:
+        events = archive.read_events(Path(backend.settings.runs_dir) / run_id / "run.mcap")
+        assert {e.get("run") for e in events if "run" in e} == {run_id}
+        states = [e for e in events if e.get("type") == "state"]
+        assert [(e["seq"], e["from"], e["to"]) for e in states] == [
+            (0, "idle", "ready"), (1, "ready", "running"), (2, "running", "stopping"), (3, "stopping", "finished")]
+        assert [e["seq"] for e in c.get(f"/api/runs/{run_id}").json()["summary"]["events"]] == [0, 1, 2, 3]
+
+
 async def _watch(url: str, token: str, channels: list[str], until_state: str, timeout_s: float, run: dict):
     """Frames and messages until the run whose id lands in run["id"] reaches until_state (a new subscriber is
     first told the latest run state, which may be an earlier run's)."""
