@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 from playwright.sync_api import Page, expect, sync_playwright
 
+from backend.services import archive
 from backend.services.live import encode_frame
 from rt_worker.params import PARAMS_DIR
 from rt_worker.worker import contract
@@ -149,6 +150,38 @@ def test_live_run_start_charts_move_and_stop(console, backend):
     expect(page.locator("#live-reason")).to_contain_text("operator stop")
     run = backend.wait_run(run_id)
     assert run["state"] == "finished" and "operator stop" in run["reason"] and run["stopped_by"] == "op-anna"
+
+
+def test_no_leftover_between_two_runs(console, backend):
+    """Two runs one after the other: the second's road override inputs are empty, its event log starts with its
+    own first event, and its archived events hold nothing of the first (run id, end state, seq)."""
+    c = console("operator")
+    page = c.page
+    log = page.locator("#event-list")
+    first = start_from_page(c, 60)
+    expect(page.locator("#live-state")).to_have_attribute("data-state", "running", timeout=START_TIMEOUT_MS)
+    page.fill('#values-card form[data-name="grade_pct"] input', "5")
+    page.click('#values-card form[data-name="grade_pct"] button')
+    expect(page.locator("#values-msg")).to_contain_text("grade_pct = 5 %")
+    expect(log).to_contain_text("set by op-anna")
+    page.click("#run-stop")
+    expect(page.locator("#live-state")).to_have_attribute("data-state", "finished", timeout=STATE_TIMEOUT_MS)
+    expect(log).to_contain_text("run finished")
+    second = start_from_page(c, 60)
+    expect(page.locator("#live-state")).to_have_attribute("data-state", "running", timeout=START_TIMEOUT_MS)
+    for field in page.locator("#values-card .setval input").all():
+        expect(field).to_have_value("")
+    expect(page.locator("#values-msg")).to_be_hidden()
+    expect(log.locator("li").last).to_contain_text(re.compile(r"run (loading|ready)"))  # the oldest entry
+    for gone in ("set by", "stop by", "finished", first):
+        expect(log).not_to_contain_text(gone)
+    page.click("#run-stop")
+    assert backend.wait_run(second)["state"] == "finished"
+    events = archive.read_events(Path(backend.settings.runs_dir) / second / "run.mcap")
+    assert {e.get("run") for e in events if "run" in e} == {second}
+    assert not any(e.get("action") == "set" for e in events)  # the first run's override stayed with it
+    states = [e for e in events if e.get("type") == "state"]
+    assert (states[0]["seq"], states[0]["from"], states[0]["to"]) == (0, "idle", "ready")
 
 
 def test_estop_by_click_and_by_key_reach_the_safe_state(console, backend):

@@ -182,11 +182,14 @@ async function onRun(run) {
   $("#live-run-id").textContent = run.id;
   $("#live-scenario").textContent = run.scenario || "—";
   $("#live-clock").textContent = run.clock || "—";
-  if (run.id !== lastRunId) { // a new run: nothing of the previous one's timing may look current
+  if (run.id !== lastRunId) { // a new run: nothing of the previous one (timing, road overrides, events) may look current
     lastRunId = run.id;
     $("#ro-timing .ro-val").textContent = "—";
     $("#ro-overruns").textContent = "overruns: —";
     $("#ro-timing").className = "ro";
+    for (const form of document.querySelectorAll("#values-card .setval")) form.reset();
+    clearMsg($("#values-msg"));
+    $("#event-list").textContent = ""; // this run's log: its own first event comes next
   }
   const key = `${run.id}:${run.state}`;
   if (key !== lastState) {
