@@ -318,6 +318,7 @@ def test_bad_scenario_shows_the_message_at_its_field(console):
     c = console("operator", "scenarios")
     page = c.page
     page.click("#sc-new")
+    page.click("#sc-example")  # the open-loop example: selector and duration filled, the pedal is changed below
     page.fill("#sc-f-name", "bad-pedal")
     page.fill("#sc-f-profile-pedal", "[[0, 0], [1, 2]]")  # pedal must lie in 0..1
     page.click("#sc-save")
@@ -395,6 +396,61 @@ def test_schedule_editor_plots_before_saving(console):
     expect(page.locator("#sd-general")).to_contain_text("Saved")
     expect(page.locator('#sd-table tr[data-name="ice-patch"]')).to_have_count(1)
     c.shot("schedules")
+
+
+def test_new_forms_start_empty_and_store_only_what_was_entered(console, backend):
+    """A new schedule saved empty-handed stores no segment; one with a µ series only stores no grade; the
+    example comes on request only, and is stored as shown. A new scenario starts empty too: saved so, it is
+    refused at its program field and nothing is stored."""
+    api = backend.client()
+
+    def stored(kind: str) -> dict:
+        return {s["name"]: s["body"] for s in api.get(f"/api/{kind}").json()}
+
+    c = console("operator", "schedules")
+    page = c.page
+    series = ("mu_left", "mu_right", "grade_pct")
+    page.click("#sd-new")
+    expect(page.locator("#sd-name")).to_have_value("")
+    for key in series:
+        expect(page.locator(f"#sd-{key}")).to_have_value("")
+    page.click("#sd-save")  # nothing typed at all: the name is required
+    expect(page.locator('[data-field="name"] .field-error')).to_be_visible()
+    c.shot("schedules-new")
+    page.fill("#sd-name", "empty-handed")
+    page.click("#sd-save")
+    expect(page.locator("#sd-general")).to_contain_text("Saved")
+    assert all(not stored("schedules")["empty-handed"].get(key) for key in series)  # no segment: the default road
+    page.click("#sd-new")
+    page.fill("#sd-name", "split-mu-only")
+    page.fill("#sd-mu_left", "0, 1.0\n10, 0.2")
+    page.click("#sd-save")
+    expect(page.locator("#sd-general")).to_contain_text("Saved")
+    got = stored("schedules")["split-mu-only"]
+    assert got["mu_left"] == [[0, 1.0], [10, 0.2]] and not got.get("mu_right") and not got.get("grade_pct")
+    page.click("#sd-new")
+    page.fill("#sd-name", "with-example")
+    page.click("#sd-example")
+    expect(page.locator("#sd-name")).to_have_value("with-example")  # what was typed stays
+    expect(page.locator("#sd-grade_pct")).to_have_value("0, 0\n200, 8")
+    assert "with-example" not in stored("schedules")  # inserted, not stored
+    page.click("#sd-save")
+    expect(page.locator("#sd-general")).to_contain_text("Saved")
+    assert stored("schedules")["with-example"]["grade_pct"] == [[0, 0], [200, 8]]
+
+    c.go("scenarios")
+    page.click("#sc-new")
+    for field in ("name", "description", "profile-pedal", "profile-selector", "duration_s", "events", "schedules"):
+        expect(page.locator(f"#sc-f-{field}")).to_have_value("")
+    page.fill("#sc-f-name", "empty-scenario")
+    page.click("#sc-save")
+    expect(page.locator('[data-field="program"] .field-error')).to_contain_text("exactly one test program")
+    assert "empty-scenario" not in stored("scenarios")
+    page.click("#sc-example")
+    expect(page.locator("#sc-f-duration_s")).to_have_value("10")
+    page.click("#sc-save")
+    expect(page.locator("#sc-general")).to_contain_text("Saved")
+    assert stored("scenarios")["empty-scenario"]["profile"]["selector"] == [[0, "D"]]
 
 
 def test_finished_run_in_the_archive_with_summary_and_downloads(console, backend, tokens):

@@ -29,17 +29,16 @@ const FIELDS = [
   { path: "limits", label: "Extra limits [{channel, level, low, high, hold_s}, ...]", kind: "json", full: true },
 ];
 
+// "Insert example" only (a new scenario starts empty): a gentle open-loop launch, pedal 0.3 from 1 s in D, 10 s
+const EXAMPLE = { description: "", profile: { pedal: [[0, 0], [1, 0.3], [10, 0.3]], selector: [[0, "D"]] }, duration_s: 10 };
+
 export function init() {
   const neu = $("#sc-new");
-  if (neu) neu.addEventListener("click", () => edit({ id: null, name: "", source: "new", body: blank() }));
+  if (neu) neu.addEventListener("click", () => edit({ id: null, name: "", source: "new", body: { description: "" } }));
 }
 
 export function show() {
   refresh();
-}
-
-function blank() {
-  return { description: "", profile: { pedal: [[0, 0], [1, 0.3], [10, 0.3]], selector: [[0, "D"]] }, duration_s: 10 };
 }
 
 async function refresh() {
@@ -110,6 +109,13 @@ function edit(sc) {
       el("button", { type: "button", id: "sc-validate", onclick: () => validate() }, "Validate"));
     buttons.append(el("button", { type: "button", id: "sc-apply-json", onclick: () => applyJson() }, "Apply JSON to the form"));
     if (sc.id) buttons.append(el("button", { type: "button", class: "danger", id: "sc-delete", onclick: remove }, "Delete"));
+    if (sc.source === "new") {
+      buttons.append(el("button", { type: "button", id: "sc-example", onclick: () => edit({ ...sc, name: $("#sc-f-name").value,
+        body: structuredClone(EXAMPLE) }), title: "fills the fields with an example (replacing what is in them); nothing is stored before you save" },
+      "Insert example"));
+      box.insertBefore(el("p", { class: "note" }, "What is saved is what the fields show: a new scenario starts empty and needs a " +
+        "name and one test program (a drive cycle, or a profile with its duration)."), form);
+    }
   }
   if (can("operator") && sc.source !== "new") {
     buttons.append(el("button", { type: "button", id: "sc-copy", onclick: () => edit({ id: null, name: `${sc.name}-copy`,

@@ -15,11 +15,14 @@ function seriesOf() {
     low: v.low, high: v.high, color: COLORS[i % COLORS.length] }));
 }
 let current = null;
+// "Insert example" only (a new schedule starts empty): an ice patch under the left wheel from 50 to 151 m,
+// the right wheel on dry road, the grade ramping to 8 % at 200 m
+const EXAMPLE = { basis: "distance", mu_left: [[0, 1.0], [50, 1.0], [51, 0.1], [150, 0.1], [151, 1.0]],
+  mu_right: [[0, 1.0]], grade_pct: [[0, 0], [200, 8]] };
 
 export function init() {
   const neu = $("#sd-new");
-  if (neu) neu.addEventListener("click", () => edit({ id: null, name: "", body: { basis: "distance",
-    mu_left: [[0, 1.0], [50, 1.0], [51, 0.1], [150, 0.1], [151, 1.0]], mu_right: [[0, 1.0]], grade_pct: [[0, 0], [200, 8]] } }));
+  if (neu) neu.addEventListener("click", () => edit({ id: null, name: "", body: { basis: "time" } }));
 }
 
 export function show() {
@@ -101,7 +104,8 @@ function edit(s) {
   const fld = (key, label, control) => el("div", { class: "field", dataset: { field: key } }, el("label", {}, label, control),
     el("div", { class: "field-error", hidden: true }));
   const grid = el("div", { class: "form-grid" },
-    fld("name", "Name", el("input", { id: "sd-name", value: s.name, disabled: ro })),
+    fld("name", "Name", el("input", { id: "sd-name", value: s.name, disabled: ro,
+      placeholder: "required: letters, digits, _ . - and spaces" })),
     fld("basis", "Basis (the x of every point)", basis),
     ...seriesOf().map((x) => fld(x.key, `${x.label} [${x.unit}]: one "x, value" per line (${x.low}..${x.high})`,
       el("textarea", { id: `sd-${x.key}`, rows: 6, disabled: ro, value: toLines(s.body[x.key]) }))));
@@ -112,9 +116,14 @@ function edit(s) {
   if (!ro) {
     box.append(el("div", { class: "buttons" },
       el("button", { type: "button", class: "primary", id: "sd-save", onclick: save }, s.id ? "Save changes" : "Save new schedule"),
-      s.id ? el("button", { type: "button", class: "danger", id: "sd-delete", onclick: remove }, "Delete") : null));
+      s.id ? el("button", { type: "button", class: "danger", id: "sd-delete", onclick: remove }, "Delete")
+        : el("button", { type: "button", id: "sd-example", onclick: () => edit({ ...s, name: $("#sd-name").value, body: EXAMPLE }),
+          title: "fills the fields with an example (replacing what is in them); nothing is stored before you save" }, "Insert example")));
   }
-  box.append(general, grid, el("h3", {}, "Preview (as the model applies it)"), plot);
+  const defaults = seriesOf().map((x) => `${x.label} ${x.def} ${x.unit}`).join(", ");
+  box.append(general, el("p", { class: "note", id: "sd-empty-note" }, `What is saved is what the fields show: a series left empty ` +
+    `stores no point, and the run keeps its default there (${defaults}); a schedule with no point at all is the default road.`),
+  grid, el("h3", {}, "Preview (as the model applies it)"), plot);
   let timer = null;
   grid.addEventListener("input", () => { clearTimeout(timer); timer = setTimeout(preview, 250); });
   grid.addEventListener("change", preview);
