@@ -49,6 +49,8 @@ class SignalOut(BaseModel):
     unit: str
     topic: str
     description: str
+    discrete: bool = Field(description="values from a set (gear, phase, mode, flag): held between samples, never "
+                                       "interpolated (rt_worker/signals.py)")
 
 
 class ParameterSetSummary(BaseModel):

@@ -7,6 +7,10 @@ topic): `input_dyno` holds what the torque pulse is seen in (air-gap and shaft t
 `input_dyno_command` what the model commands the drive (mean setpoint, the k_c factors of the maps).
 
 SI units; where a channel is not SI, the unit is in its name (engine_speed_rpm, vehicle_speed_kmh).
+
+`discrete`: the channel takes values from a set (a gear, a phase, a mode, a flag, a cylinder number), so a
+value between two samples is the earlier sample's (sample-and-hold), never an interpolation of the two; every
+other channel is continuous (the CSV export interpolates it linearly, backend/services/exports.py).
 """
 
 from collections import namedtuple
@@ -15,7 +19,7 @@ import numpy as np
 
 from rt_worker.model.torque_pulse import N_KC_MAX
 
-Signal = namedtuple("Signal", "name unit topic description")
+Signal = namedtuple("Signal", "name unit topic description discrete", defaults=(False,))
 
 SIGNALS = (
     Signal("time_s", "s", "clock", "simulation time"),
@@ -28,7 +32,7 @@ SIGNALS = (
     Signal("mu_right", "-", "road", "peak friction under the right front wheel"),
     Signal("pedal", "-", "driver", "accelerator pedal 0..1"),
     Signal("brake", "-", "driver", "brake demand 0..1"),
-    Signal("selector", "-", "driver", "selector 0 P, 1 R, 2 N, 3 D"),
+    Signal("selector", "-", "driver", "selector 0 P, 1 R, 2 N, 3 D", discrete=True),
     Signal("engine_speed_rpm", "rpm", "engine", "engine (input dyno) speed"),
     Signal("engine_torque_mean_nm", "N m", "engine", "mean engine torque after the lag, before the cut"),
     Signal("torque_cut_nm", "N m", "engine", "torque cut applied on the TCU's request"),
@@ -40,11 +44,11 @@ SIGNALS = (
              f"combustion modulation (J_m/J_e) k_c,{j + 1} sent to the drive")
       for j in range(N_KC_MAX)],
     Signal("turbine_speed_rpm", "rpm", "transmission", "turbine speed"),
-    Signal("gear", "-", "transmission", "engaged gear (-1 R, 0 N/P)"),
-    Signal("gear_request", "-", "transmission", "ECU gear request"),
-    Signal("shift_phase", "-", "transmission", "0 none, 1 fill, 2 torque, 3 inertia, 4 end"),
-    Signal("lockup_state", "-", "transmission", "0 open, 1 slipping, 2 locked"),
-    Signal("torque_reduction_request", "-", "transmission", "TCU asks the ECU for a cut"),
+    Signal("gear", "-", "transmission", "engaged gear (-1 R, 0 N/P)", discrete=True),
+    Signal("gear_request", "-", "transmission", "ECU gear request", discrete=True),
+    Signal("shift_phase", "-", "transmission", "0 none, 1 fill, 2 torque, 3 inertia, 4 end", discrete=True),
+    Signal("lockup_state", "-", "transmission", "0 open, 1 slipping, 2 locked", discrete=True),
+    Signal("torque_reduction_request", "-", "transmission", "TCU asks the ECU for a cut", discrete=True),
     Signal("oncoming_capacity_nm", "N m", "transmission", "sum of shift-clutch capacities"),
     Signal("output_speed_rad_s", "rad/s", "transmission", "differential carrier speed"),
     Signal("halfshaft_torque_left_nm", "N m", "output_dyno", "left half-shaft torque meter"),
@@ -57,10 +61,10 @@ SIGNALS = (
     Signal("wheel_slip_right", "-", "wheels", "right slip ratio"),
     Signal("tire_force_left_n", "N", "wheels", "left longitudinal tire force"),
     Signal("tire_force_right_n", "N", "wheels", "right longitudinal tire force"),
-    Signal("tire_mode_left", "-", "wheels", "left wheel automaton: 0 ROLL, 1 SLIP"),
-    Signal("tire_mode_right", "-", "wheels", "right wheel automaton: 0 ROLL, 1 SLIP"),
+    Signal("tire_mode_left", "-", "wheels", "left wheel automaton: 0 ROLL, 1 SLIP", discrete=True),
+    Signal("tire_mode_right", "-", "wheels", "right wheel automaton: 0 ROLL, 1 SLIP", discrete=True),
     Signal("brake_torque_left_nm", "N m", "wheels", "left front brake torque"),
-    Signal("misfire_cylinder", "-", "engine", "0 none, n: cylinder n misfires"),
+    Signal("misfire_cylinder", "-", "engine", "0 none, n: cylinder n misfires", discrete=True),
 )
 
 NAMES = tuple(s.name for s in SIGNALS)

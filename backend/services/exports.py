@@ -16,9 +16,18 @@ MF4 (`export_mf4`)
 
 CSV (`export_csv`)
 * One header line `time_s,<channel>,...` (channel names carry their units), one row per grid time
-  k * (4000 / rate_hz) ticks from the first to the last sample of the selected topics; a cell holds the
-  channel's exact sample at that tick if its topic has one, else it is empty. Floats are written with
+  k * (4000 / rate_hz) ticks from the first to the last sample of the selected topics. Floats are written with
   repr(), which round-trips float64 exactly (NaN as "nan"). Streamed in windows, never whole in memory.
+* Every topic is resampled onto the grid (RESAMPLING says it in short for the API's description): a grid
+  time between two consecutive samples of a topic gets, for a continuous channel, the linear interpolation
+  of the two (at a sample's own tick: that sample's exact value), for a discrete one (`discrete` in the
+  signal schema rt_worker/signals.py: gear, shift phase, modes, flags) the earlier sample's value
+  (sample-and-hold: only values that occurred). Before a topic's first and after its last sample (a slow
+  topic at the run's ends) the nearest sample is held, for at most one sample period of that topic. A cell
+  is empty only inside a gap in the archive (dropped blocks, which the archive's `gap` events report: two
+  consecutive samples further apart than the topic's period): lost data is not made up.
+* No anti-alias filter: a grid value is the signal at that instant, not a mean over the grid period (a 4 kHz
+  torque pulse on a 100 Hz grid aliases; the MF4 export keeps every topic at its own rate).
 
 The backend's cache (`csv_request`, `ExportPool`)
 * A CSV request has one canonical form, which names its file: the rate as whole Hz dividing the tick rate,
@@ -57,6 +66,11 @@ from rt_worker.signals import NAMES, by_name
 WINDOW_S = 10.0  # sim seconds per read window: ~5 MB of trace at the default rates
 # csv wants Python objects (~50 bytes a cell): a whole 10 s window at 4 kHz would be ~100 MB of them
 CSV_PIECE_ROWS = 8192
+RESAMPLING = ("Every topic is resampled onto the rate_hz grid: continuous channels interpolated linearly between "
+              "their two neighbouring samples (exact at a sample's own tick), discrete ones (`discrete` in GET "
+              "/api/signals: gear, shift phase, modes, flags) held from the earlier sample, so they only take values "
+              "that occurred; at the run's ends a slow topic's nearest sample is held for up to one of its sample "
+              "periods. A cell is empty only inside a gap of the archive (dropped blocks). No anti-alias filter.")
 
 
 def _describe(name: str) -> tuple[str, str]:
@@ -163,8 +177,8 @@ def _text_out(out):
 
 
 def export_csv(mcap_path, out_path_or_file, rate_hz: float | None = None, channels=None) -> int:
-    """CSV of the trace on a rate_hz grid (default: the highest rate among the selected topics).
-    Returns the number of data rows."""
+    """CSV of the trace resampled onto a rate_hz grid (default: the highest rate among the selected topics; the
+    rule in the module docstring). Returns the number of data rows."""
     layout = archive.topic_layout(mcap_path)  # NotAnArchiveError for anything else
     cols, per_topic = _select(layout, channels)
     if rate_hz is None:
@@ -173,48 +187,94 @@ def export_csv(mcap_path, out_path_or_file, rate_hz: float | None = None, channe
     if not ok or archive.TICK_HZ % int(rate_hz):
         raise ValueError(f"rate_hz {rate_hz!r} does not divide the {archive.TICK_HZ} Hz tick rate")
     step = archive.TICK_HZ // int(rate_hz)
+    topics = [_Topic(archive.TICK_HZ // layout[t][0], columns) for t, columns in per_topic.items()]
     rows = 0
     with _text_out(out_path_or_file) as f:
         w = csv.writer(f, lineterminator="\n")
         w.writerow(["time_s", *cols])
         if not per_topic:
             return 0
-        pending = None  # one window of lookahead: a window ends where the next one's first sample starts
         next_row = None
         for window in archive.iter_topics(mcap_path, list(per_topic), window_s=WINDOW_S):
-            ticks = {t: np.rint(a["time_s"] / archive.TICK_S).astype(np.int64) for t, a in window.items()}
-            first = min(int(k[0]) for k in ticks.values())
-            if pending is None:
-                next_row = -(-first // step) * step
-            else:
-                rows += _write_rows(w, pending, per_topic, len(cols), next_row, first, step)
-                next_row = -(-first // step) * step
-            pending = (window, ticks)
-        if pending is not None:
-            last = max(int(k[-1]) for k in pending[1].values())
-            rows += _write_rows(w, pending, per_topic, len(cols), next_row, last + 1, step)
+            for t, a in zip(per_topic, topics, strict=True):
+                if t in window:
+                    a.add(window[t])
+            if next_row is None and any(len(t.ticks) for t in topics):
+                next_row = -(-min(int(t.ticks[0]) for t in topics if len(t.ticks)) // step) * step
+            if next_row is not None and all(len(t.ticks) for t in topics):
+                # a grid time up to every topic's last sample so far has its samples on both sides in the buffers
+                upto = min(int(t.ticks[-1]) for t in topics) + 1
+                rows += _write_rows(w, topics, len(cols), next_row, upto, step)
+                next_row = max(next_row, -(-upto // step) * step)
+                for t in topics:
+                    t.drop_before(next_row)
+        if next_row is not None:
+            last = max(int(t.ticks[-1]) for t in topics if len(t.ticks))
+            rows += _write_rows(w, topics, len(cols), next_row, last + 1, step)
     return rows
 
 
-def _write_rows(w, pending, per_topic, n_cols, lo, hi, step) -> int:
-    """Grid rows lo <= tick < hi (lo a multiple of step) from one window, CSV_PIECE_ROWS at a time."""
+class _Topic:
+    """One topic's samples not yet written past (ticks, values), and how to resample them onto a grid."""
+
+    def __init__(self, decimation: int, columns: list[tuple[int, str]]):
+        self.decimation = decimation  # ticks between two consecutive samples
+        self.columns = [c for c, _ in columns]
+        self.names = [n for _, n in columns]
+        self.discrete = np.array([_discrete(n) for n in self.names], bool)
+        self.ticks = np.zeros(0, np.int64)
+        self.values = np.zeros((0, len(columns)))
+
+    def add(self, a: np.ndarray) -> None:
+        self.ticks = np.concatenate([self.ticks, np.rint(a["time_s"] / archive.TICK_S).astype(np.int64)])
+        self.values = np.concatenate([self.values, np.column_stack([a[n] for n in self.names])])
+
+    def drop_before(self, tick: int) -> None:
+        """Keeps the last sample at or before `tick` (the left neighbour of the grid times from there) and the rest."""
+        keep = max(int(np.searchsorted(self.ticks, tick, side="right")) - 1, 0)
+        self.ticks, self.values = self.ticks[keep:], self.values[keep:]
+
+    def at(self, grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(values (len(grid), channels), whether the topic has a value at each grid tick): the rule in the module
+        docstring."""
+        k, v = self.ticks, self.values
+        if not len(k):
+            return np.zeros((len(grid), len(self.names))), np.zeros(len(grid), bool)
+        after = np.searchsorted(k, grid, side="left")  # the first sample at or after the grid tick
+        before = np.searchsorted(k, grid, side="right") - 1  # the last one at or before it
+        edge = (before < 0) | (after >= len(k))
+        left = np.where(before < 0, after, before)
+        right = np.where(after >= len(k), before, after)
+        span = k[right] - k[left]
+        has = np.where(edge, np.abs(grid - k[left]) <= self.decimation, span <= self.decimation)
+        frac = ((grid - k[left]) / np.maximum(span, 1))[:, None]
+        a, b = v[left], v[right]
+        out = np.where(frac == 0, a, a + frac * (b - a))  # at a sample: its exact value (no 0 * NaN)
+        out[:, self.discrete] = a[:, self.discrete]
+        return out, has
+
+
+def _discrete(name: str) -> bool:
+    try:
+        return by_name(name).discrete
+    except KeyError:  # a channel an older schema had: continuous
+        return False
+
+
+def _write_rows(w, topics: list[_Topic], n_cols: int, lo: int, hi: int, step: int) -> int:
+    """Grid rows lo <= tick < hi (lo a multiple of step), CSV_PIECE_ROWS at a time."""
     span = step * CSV_PIECE_ROWS
     if hi - lo > span:
-        return sum(_write_rows(w, pending, per_topic, n_cols, a, min(hi, a + span), step) for a in range(lo, hi, span))
-    window, ticks = pending
+        return sum(_write_rows(w, topics, n_cols, a, min(hi, a + span), step) for a in range(lo, hi, span))
     grid = np.arange(lo, hi, step, dtype=np.int64)
     if not len(grid):
         return 0
     cells = np.full((len(grid), n_cols + 1), "", dtype=object)
     cells[:, 0] = (grid * archive.TICK_S).tolist()
-    for topic, columns in per_topic.items():
-        if topic not in window:
-            continue
-        k = ticks[topic]
-        on = (k % step == 0) & (k >= lo) & (k < hi)
-        pos = (k[on] - lo) // step
-        for c, name in columns:
-            cells[pos, c] = window[topic][name][on].tolist()
+    for topic in topics:
+        values, has = topic.at(grid)
+        for j, c in enumerate(topic.columns):
+            cells[has, c] = values[has, j].tolist()
     w.writerows(cells.tolist())
     return len(grid)
 

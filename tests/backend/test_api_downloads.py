@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import base64
 import concurrent.futures
+import csv
 import hashlib
 import hmac
+import io
 import json
 import os
 import stat
@@ -14,7 +16,10 @@ import time
 from pathlib import Path
 
 import httpx
+import numpy as np
 import pytest
+
+from backend.services import archive
 
 CHANNELS = ["vehicle_speed_kmh", "gear"]
 
@@ -126,3 +131,43 @@ def test_a_bad_csv_request_is_a_422_naming_it(backend, finished, query, field):
     r = backend.client().get(f"/api/runs/{finished['id']}/csv", params=query)
     assert r.status_code == 422, r.text
     assert field in r.text
+
+
+@pytest.fixture(scope="module")
+def mixed_rates(backend):
+    """A batch run archived with 250 Hz (engine, output_dyno: the defaults) and 50 Hz (driver, road) topics."""
+    sc = {"name": "mixed-rates", "cycle": "ftp75",
+          "recording": {"rate_hz": 100, "archive_hz": {"driver": 50, "road": 50}}}
+    r = backend.client().post("/api/runs", json={"scenario": sc, "clock": "batch", "duration_s": 3})
+    assert r.status_code == 201, r.text
+    run = backend.wait_run(r.json()["id"])
+    assert run["state"] == "finished", run["reason"]
+    mcap = Path(backend.settings.runs_dir) / run["id"] / "run.mcap"
+    rates = {t: rate for t, (rate, _) in archive.topic_layout(mcap).items()}
+    assert rates["engine"] == rates["output_dyno"] == 250 and rates["driver"] == rates["road"] == 50, rates
+    return run, archive.read_topics(mcap)
+
+
+def test_a_csv_export_at_100_hz_of_a_run_with_250_hz_and_50_hz_topics_has_no_empty_cell(backend, mixed_rates):
+    run, topics = mixed_rates
+    r = backend.client().get(f"/api/runs/{run['id']}/csv", params={"rate_hz": 100})
+    assert r.status_code == 200, r.text
+    lines = list(csv.reader(io.StringIO(r.text)))
+    header, body = lines[0], lines[1:]
+    assert len(body) > 3 * 100 and not [(i, row) for i, row in enumerate(body) if "" in row]
+    ticks = np.rint(np.array([float(row[0]) for row in body]) / archive.TICK_S).astype(np.int64)
+    assert set(np.diff(ticks)) == {40}  # 100 Hz
+    first = min(a["time_s"][0] for a in topics.values())
+    last = max(a["time_s"][-1] for a in topics.values())
+    assert ticks[0] * archive.TICK_S - first < 0.01 and last - ticks[-1] * archive.TICK_S < 0.01  # the run's span
+    col = {name: np.array([float(row[j]) for row in body]) for j, name in enumerate(header)}
+    for topic, name in (("engine", "engine_speed_rpm"), ("output_dyno", "halfshaft_torque_left_nm"),
+                        ("road", "grade_pct")):  # continuous: between the samples on the line through them
+        a = topics[topic]
+        expect = np.interp(ticks * archive.TICK_S, a["time_s"], a[name])
+        assert np.allclose(col[name], expect, rtol=1e-12, atol=1e-9), name
+    for topic, name in (("driver", "selector"), ("engine", "misfire_cylinder")):  # discrete: held, not blended
+        a = topics[topic]
+        k = np.rint(a["time_s"] / archive.TICK_S).astype(np.int64)
+        held = a[name][np.maximum(np.searchsorted(k, ticks, side="right") - 1, 0)]
+        assert np.array_equal(col[name], held) and set(col[name]) <= set(a[name]), name

@@ -140,7 +140,8 @@ def make_ticket(run_id: str, item: TicketIn, who: Viewer, key: TicketKey,
 @router.get("/runs/{run_id}/{kind}", summary="Download the run's MCAP archive, rerun recording, or an MF4/CSV export",
             description="With the bearer token, or a `ticket` from POST /api/runs/{id}/tickets. Exports are made "
                         "on the first request (one file per distinct CSV rate and channel set), in worker "
-                        "processes of their own; the request waits for it without holding a thread.",
+                        "processes of their own; the request waits for it without holding a thread. CSV: "
+                        + exports.RESAMPLING,
             response_class=FileResponse,
             responses={200: {"content": {"application/octet-stream": {}, "text/csv": {}}}, 409: {}})
 async def download(run_id: str, kind: Literal["mcap", "rrd", "mf4", "csv"], csv: CsvQuery, _: Downloader,

@@ -100,10 +100,10 @@ def read_csv(text):
     return lines[0], lines[1:]
 
 
-def test_csv_exact_values_and_empties(arch):
+def test_csv_interpolates_continuous_channels_holds_discrete_ones_and_is_empty_only_in_a_gap(arch):
     path, rows, kept, _ = arch
     buf = io.StringIO()
-    cols = ["engine_speed_rpm", "vehicle_speed_kmh", "input_torque_airgap_nm", "schedule_speed_kmh"]
+    cols = ["engine_speed_rpm", "vehicle_speed_kmh", "input_torque_airgap_nm", "schedule_speed_kmh", "gear"]
     n = exports.export_csv(path, buf, channels=cols)
     header, body = read_csv(buf.getvalue())
     assert header == ["time_s", *cols]
@@ -112,11 +112,32 @@ def test_csv_exact_values_and_empties(arch):
     assert [float(r[0]) for r in body] == (ticks * 250e-6).tolist()  # exact, not approx
     for j, name in enumerate(cols, start=1):
         rate = archive.DEFAULT_RATES_HZ[by_name(name).topic]
-        has = kept & (ticks % (4000 // rate) == 0)
-        assert [r[j] != "" for r in body] == has.tolist(), name
-        got = np.array([float(r[j]) for r, h in zip(body, has, strict=True) if h])
-        assert bits_equal(got, rows[has, getattr(CH, name)]), name  # repr round-trips, NaN included
+        sampled = kept & (ticks % (4000 // rate) == 0)
+        k = ticks[sampled]
+        gap = (ticks > k[k < 1001].max()) & (ticks < k[k > 1500].min())  # ticks 1001..1500 dropped
+        assert [r[j] == "" for r in body] == gap.tolist(), name  # empty inside the gap only
+        got = np.array([float(r[j]) if r[j] else np.nan for r in body])
+        trace = rows[:, getattr(CH, name)]
+        assert bits_equal(got[sampled], trace[sampled]), name  # at a sample's tick: its exact value
+        between = ~sampled & ~gap
+        if name == "gear":  # discrete: the earlier sample's value (ticks 1..3: the first's, at 4), never a blend
+            held = trace[sampled][np.maximum(np.searchsorted(k, ticks[between], side="right") - 1, 0)]
+            assert bits_equal(got[between], held) and set(got[between]) <= set(trace[sampled])
+        elif name != "schedule_speed_kmh":  # (NaN every 7th tick: a NaN neighbour gives NaN)
+            expect = np.interp(ticks[between], k, trace[sampled])
+            assert np.allclose(got[between], expect, rtol=0, atol=1e-9), name
+            assert np.abs(got[between] - trace[between]).max(initial=0) < 0.08, name  # the 4 kHz trace: noise 0.01
     assert "nan" in {r[4] for r in body}
+
+
+def test_csv_holds_a_slow_topics_nearest_sample_at_the_runs_start(arch):
+    path, rows, _, _ = arch
+    buf = io.StringIO()
+    exports.export_csv(path, buf, rate_hz=4000, channels=["input_shaft_torque_nm", "grade_pct"])
+    _, body = read_csv(buf.getvalue())
+    grade = [r[2] for r in body]
+    # road at 100 Hz: its first sample at tick 40; the grid starts at tick 1 (input_dyno's first)
+    assert grade[:40] == [repr(float(rows[39, CH.grade_pct]))] * 40
 
 
 def test_csv_rate_default_channels_and_windows(arch, monkeypatch):
@@ -127,7 +148,8 @@ def test_csv_rate_default_channels_and_windows(arch, monkeypatch):
     assert header == ["time_s", *NAMES[1:]]
     assert len(body) == 1000 and body[0][0] == repr(4 * 250e-6)  # ticks 4, 8, ..., 4000
     col = header.index("vehicle_speed_kmh")
-    assert sum(r[col] != "" for r in body) == kept[39::40].sum()  # 100 Hz samples outside the gap
+    grid = np.arange(4, 4001, 4)  # 100 Hz samples at ticks 40, 80, ...: none from 1001 to 1519 (the gap)
+    assert [r[col] == "" for r in body] == ((grid > 1000) & (grid < 1520)).tolist()
     monkeypatch.setattr(exports, "WINDOW_S", 0.013)  # window edges anywhere: the same text
     monkeypatch.setattr(exports, "CSV_PIECE_ROWS", 7)
     many = io.BytesIO()
