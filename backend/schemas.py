@@ -150,6 +150,11 @@ class RunDetail(RunOut):
     scenario: dict
 
 
+class RunWaited(RunDetail):
+    ended: bool = Field(description="true: the run has ended (state is one of the ended states); false: the "
+                                    "timeout passed first and the run is still active")
+
+
 class StopOut(BaseModel):
     run: str | None
     effective: bool

@@ -33,6 +33,7 @@ from backend.services import catalog
 from backend.services.archive import ArchiveWriter
 from backend.services.estop import EstopLatch
 from backend.services.rerun_sink import RerunSink
+from backend.services.state_watch import StateWatch
 from backend.services.worker_link import WorkerLink, WorkerUnavailable
 from rt_worker.signals import N_CHANNELS
 from rt_worker.worker import contract as c
@@ -106,6 +107,7 @@ class RunManager:
         self._abort_left_active()
         self.link: WorkerLink = link_factory(self.on_trace, self.on_lost)
         self.stats = {"foreign_messages": 0, "trace_errors": 0}
+        self.watch = StateWatch(hub.loop)  # wakes GET /api/runs/{id}/wait on each state change
 
     def _abort_left_active(self) -> None:
         with self.db.sessions() as s:
@@ -448,6 +450,8 @@ class RunManager:
                     continue  # a late state event never reopens an ended run
                 setattr(row, k, v)
             s.commit()
+        if "state" in fields:
+            self.watch.changed()
 
     def _action(self, run_id: str | None, user: str, action: str, detail: dict, db: Database | None = None) -> None:
         with (db or self.db).sessions() as s:

@@ -11,6 +11,7 @@ import signal
 import struct
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -203,3 +204,44 @@ def test_signals_come_from_the_schema(backend):
     got = backend.client().get("/api/signals").json()
     assert [s["name"] for s in got] == list(NAMES)
     assert {s["name"]: s["unit"] for s in got}["engine_speed_rpm"] == "rpm"
+
+
+def test_wait_answers_at_the_timeout_while_the_run_is_active_and_as_soon_as_it_ends(backend):
+    c = backend.client()
+    r = c.post("/api/runs", json={"scenario": "ftp75", "clock": "batch", "duration_s": 1800})
+    assert r.status_code == 201, r.text
+    run_id = r.json()["id"]
+    t0 = time.monotonic()
+    w = c.get(f"/api/runs/{run_id}/wait", params={"timeout_s": 0.5})
+    assert w.status_code == 200, w.text
+    assert w.json()["ended"] is False and w.json()["state"] in ("loading", "ready", "running")
+    assert 0.5 <= time.monotonic() - t0 < 5
+
+    def stop_soon():
+        time.sleep(1.0)
+        backend.client().post(f"/api/runs/{run_id}/stop")
+
+    stopper = threading.Thread(target=stop_soon)
+    t0 = time.monotonic()
+    stopper.start()
+    w = c.get(f"/api/runs/{run_id}/wait", params={"timeout_s": 300})
+    waited = time.monotonic() - t0
+    stopper.join()
+    assert w.status_code == 200, w.text
+    got = w.json()
+    assert got.pop("ended") is True and got["state"] in ("finished", "aborted")
+    assert waited < 60, waited  # woken by the end, not by the timeout
+    assert got == c.get(f"/api/runs/{run_id}").json()  # the run as GET /api/runs/{id} gives it
+    t0 = time.monotonic()
+    again = c.get(f"/api/runs/{run_id}/wait", params={"timeout_s": 300})
+    assert again.json()["ended"] is True and time.monotonic() - t0 < 5  # an ended run: at once
+
+
+def test_wait_refuses_a_bad_timeout_and_an_unknown_run(backend):
+    c = backend.client()
+    for bad, why in (("-1", "greater than or equal to 0"), ("nan", "finite"), ("inf", "finite"),
+                     ("601", "less than or equal to 600"), ("soon", "valid number")):
+        r = c.get("/api/runs/no-such-run/wait", params={"timeout_s": bad})  # the query is checked first
+        assert r.status_code == 422, (bad, r.text)
+        assert r.json()["detail"][0]["loc"] == ["query", "timeout_s"] and why in r.text, (bad, r.text)
+    assert c.get("/api/runs/no-such-run/wait", params={"timeout_s": 1}).status_code == 404

@@ -1,4 +1,5 @@
 import asyncio
+import contextlib
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Annotated, Literal
@@ -11,12 +12,14 @@ from sqlalchemy import select
 from backend import auth
 from backend.api.deps import DB, CsvQuery, Downloader, Manager, Operator, TicketKey, Viewer, ticket_query
 from backend.db import OperatorAction, RunRow
-from backend.schemas import ActionOut, RunDetail, RunIn, RunOut, SetIn, StopOut, TicketIn, TicketOut
+from backend.schemas import ActionOut, RunDetail, RunIn, RunOut, RunWaited, SetIn, StopOut, TicketIn, TicketOut
 from backend.services import catalog, exports
 from rt_worker.worker.contract import RUN_ACTIVE as ACTIVE
+from rt_worker.worker.contract import RUN_ENDED as ENDED
 from rt_worker.worker.contract import SETTABLE
 
 router = APIRouter(tags=["runs"])
+MAX_WAIT_S = 600.0  # one wait request at most: below the idle timeouts of common proxies; a client asks again
 FILES = {"mcap": ("run.mcap", "application/octet-stream"), "rrd": ("run.rrd", "application/octet-stream"),
          "mf4": ("run.mf4", "application/octet-stream"), "csv": ("run.csv", "text/csv")}
 
@@ -41,8 +44,8 @@ def _get(db, run_id: str) -> RunRow:
 
 @router.post("/runs", response_model=RunOut, status_code=201, summary="Start a run",
              description="Loads the scenario on the worker and starts it; answers at once with the run's id and "
-                         "state 'loading'. Poll GET /api/runs/{id} (or watch WS /api/live) for its state; once it "
-                         "ended, `summary` has the fields of `til sim --json`. One run at a time: 409 while "
+                         "state 'loading'. GET /api/runs/{id}/wait answers when it ends (or watch WS /api/live); "
+                         "once it ended, `summary` has the fields of `til sim --json`. One run at a time: 409 while "
                          "another is active, and while an e-stop is latched.",
              responses={409: {"description": "a run is active, or the e-stop is latched"},
                         503: {"description": "no worker"}, 507: {"description": "not enough free disk"}})
@@ -81,6 +84,33 @@ def list_runs(db: DB, manager: Manager, _: Viewer,
 @router.get("/runs/{run_id}", response_model=RunDetail, summary="A run: state, and its summary once it ended")
 def get_run(run_id: str, db: DB, manager: Manager, _: Viewer) -> RunDetail:
     return _out(_get(db, run_id), manager, RunDetail)
+
+
+@router.get("/runs/{run_id}/wait", response_model=RunWaited, summary="Wait for a run to end",
+            description="Answers when the run ends, or when `timeout_s` has passed, whichever comes first, with the "
+                        "run as GET /api/runs/{id} gives it and `ended` saying which (an ended run answers at once). "
+                        f"timeout_s: 0 to {MAX_WAIT_S:g} s; ask again for longer. Woken by the run's state changes, "
+                        "not by polling.")
+async def wait_run(run_id: str, db: DB, manager: Manager, _: Viewer,
+                   timeout_s: Annotated[float, Query(ge=0, le=MAX_WAIT_S, allow_inf_nan=False,
+                                                     description=f"seconds to wait at most, 0..{MAX_WAIT_S:g}")] = 30.0,
+                   ) -> RunWaited:
+    db.close()  # after the caller is known: a waiting request holds no catalog connection
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout_s
+    while True:
+        change = manager.watch.next_change()  # before the read: a change filed during it still wakes us
+        run = await asyncio.to_thread(_read, manager, run_id)
+        left = deadline - loop.time()
+        if run.state in ENDED or left <= 0:
+            return RunWaited(**run.model_dump(), ended=run.state in ENDED)
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(change.wait(), left)
+
+
+def _read(manager, run_id: str) -> RunDetail:
+    with manager.db.sessions() as s:
+        return _out(_get(s, run_id), manager, RunDetail)
 
 
 @router.get("/runs/{run_id}/actions", response_model=list[ActionOut], summary="Who did what to the run")
