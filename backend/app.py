@@ -88,7 +88,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             db.engine.dispose()
             manager.estop_db.engine.dispose()
 
+    # operationId = the route function's name (start_run, get_run, wait_run, list_runs, ...): what a generated
+    # client calls its methods, instead of FastAPI's start_run_api_runs_post; tests/backend keep them unique
     app = FastAPI(title="TiL test cell", version=software_version(), lifespan=lifespan,
+                  generate_unique_id_function=lambda route: route.name,
                   description="Transmission-in-the-loop test cell: scenarios, drive cycles, schedules, runs and "
                               "their archives. Every route needs `Authorization: Bearer <token>` except "
                               "/api/health; roles viewer < operator < admin.")

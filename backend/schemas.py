@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import enum
 from datetime import datetime
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from rt_worker.worker.contract import RunState, SettableName
+from rt_worker.worker.contract import RUN_STATES, SettableName
+
+# a named enum (one schema component, one type in a generated client) of the contract's run states, not a copy
+RunState = enum.StrEnum("RunState", {state: state for state in RUN_STATES})
 
 
 class Strict(BaseModel):

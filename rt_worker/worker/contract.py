@@ -45,7 +45,6 @@ RUN_STATES = RUN_ACTIVE + RUN_ENDED
 # asked (done) or not (bad); the console colours the state with it (its CSS class st-<kind>)
 RUN_STATE_KIND = {"loading": "busy", "ready": "busy", "running": "run", "stopping": "warn", "finished": "done",
                   "aborted": "bad", "faulted": "bad", "failed": "bad"}
-RunState = Literal[RUN_STATES]  # (a tuple subscript is the same Literal as its items written out)
 
 # ------------------------------------------------------------------------------------------ settable values
 

@@ -235,6 +235,9 @@ def test_wait_answers_at_the_timeout_while_the_run_is_active_and_as_soon_as_it_e
     t0 = time.monotonic()
     again = c.get(f"/api/runs/{run_id}/wait", params={"timeout_s": 300})
     assert again.json()["ended"] is True and time.monotonic() - t0 < 5  # an ended run: at once
+    assert run_id in [r["id"] for r in c.get("/api/runs", params={"state": got["state"]}).json()]
+    r = c.get("/api/runs", params={"state": "done"})  # the filter takes the contract's states only
+    assert r.status_code == 422 and "finished" in r.text, r.text
 
 
 def test_wait_refuses_a_bad_timeout_and_an_unknown_run(backend):

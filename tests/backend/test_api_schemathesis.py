@@ -24,7 +24,7 @@ def test_no_server_error_anywhere_nan_infinity_and_huge_numbers_included(backend
          "--header", f"Authorization: Bearer {token}", "--max-examples", "25", "--seed", "1",
          "--report", "junit", "--report-dir", str(tmp_path), "--workers", "1",
          # revoking its own token would leave the rest of the run 401s (revocation: test_api_roles.py)
-         "--exclude-operation-id", "revoke_token_api_tokens__token_id__delete"],
+         "--exclude-operation-id", "revoke_token"],
         capture_output=True, text=True, timeout=900, cwd=tmp_path, env={**os.environ, "SCHEMATHESIS_HOOKS": str(HOOKS)})
     out = p.stdout + p.stderr
     assert p.returncode == 0, out[-6000:]

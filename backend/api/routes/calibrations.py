@@ -29,7 +29,7 @@ def _get(db, job_id: str) -> CalibrationRow:
              description="Answers at once (state queued); poll GET /api/calibrations/{id} for progress and the "
                          "result; POST .../apply (admin) makes its table the one the ECU reads. One calibration "
                          "at a time.")
-def start(item: CalibrationIn, request: Request, who: Operator) -> CalibrationOut:
+def start_calibration(item: CalibrationIn, request: Request, who: Operator) -> CalibrationOut:
     if item.parameter_set not in paramset.list_sets():  # a name, never a path
         raise catalog.error(["body", "parameter_set"], f"unknown parameter set '{item.parameter_set}' "
                                                        f"(known: {', '.join(paramset.list_sets())})")
@@ -48,7 +48,7 @@ def get_calibration(job_id: str, db: DB, _: Viewer) -> CalibrationOut:
 
 
 @router.post("/{job_id}/cancel", response_model=CalibrationOut, summary="Cancel a running calibration")
-def cancel(job_id: str, db: DB, request: Request, _: Operator) -> CalibrationOut:
+def cancel_calibration(job_id: str, db: DB, request: Request, _: Operator) -> CalibrationOut:
     _get(db, job_id)
     request.app.state.calibrations.cancel(job_id)
     db.expire_all()
@@ -62,7 +62,7 @@ def cancel(job_id: str, db: DB, request: Request, _: Operator) -> CalibrationOut
                          "when the job is not finished, or when the set's table changed since the job ran "
                          "(another calibration applied meanwhile): the result would be stale.",
              responses={409: {"description": "not finished, or stale (the table changed since the job ran)"}})
-def apply(job_id: str, db: DB, request: Request, who: Admin) -> CalibrationOut:
+def apply_calibration(job_id: str, db: DB, request: Request, who: Admin) -> CalibrationOut:
     _get(db, job_id)
     row = request.app.state.calibrations.apply(job_id, who.name)
     return _out(row)

@@ -32,8 +32,8 @@ def _press(app, token: str | None) -> dict:
              description="Allowed to every role, in every state: a running run makes its fast stop, one still "
                          "loading or ready is cancelled, and it is always sent to the worker. It latches: no run "
                          "starts (409) until POST /api/estop/reset. `effective`: the worker acknowledged it.")
-async def estop(request: Request,
-                creds: HTTPAuthorizationCredentials | None = Depends(_bearer)) -> StopOut:  # noqa: B008
+async def press_estop(request: Request,
+                      creds: HTTPAuthorizationCredentials | None = Depends(_bearer)) -> StopOut:  # noqa: B008
     token = creds.credentials if creds else None
     out = await asyncio.get_running_loop().run_in_executor(_THREADS, _press, request.app, token)
     return StopOut(**out)
@@ -42,5 +42,5 @@ async def estop(request: Request,
 @router.post("/estop/reset", response_model=EstopState, summary="Reset a latched e-stop (audited)",
              description="Operator role. Refused (409) while a run is still active or when nothing is latched.",
              responses={409: {"description": "not latched, or the bench is not at rest yet"}})
-def reset(manager: Manager, who: Operator) -> EstopState:
+def reset_estop(manager: Manager, who: Operator) -> EstopState:
     return EstopState(**manager.reset_estop(who.name))

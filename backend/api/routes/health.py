@@ -7,7 +7,7 @@ router = APIRouter(tags=["health"])
 
 
 @router.get("/health", response_model=Health, summary="Liveness of the backend and its worker (no token needed)")
-def health(request: Request) -> Health:
+def get_health(request: Request) -> Health:
     m = request.app.state.manager
     link = m.link
     active = m.active

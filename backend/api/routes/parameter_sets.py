@@ -14,7 +14,7 @@ def _load(name: str) -> paramset.ParameterSet:
 
 
 @router.get("", response_model=list[ParameterSetSummary], summary="Parameter sets in maps/params, with their overlays")
-def list_sets(_: Viewer) -> list[ParameterSetSummary]:
+def list_parameter_sets(_: Viewer) -> list[ParameterSetSummary]:
     out = []
     for name in paramset.list_sets():
         ps = _load(name)
@@ -25,7 +25,7 @@ def list_sets(_: Viewer) -> list[ParameterSetSummary]:
 
 @router.get("/{name}", response_model=ParameterSetOut, summary="Every value of a set, by component (SI units "
             "or the unit in the key)")
-def get_set(name: str, _: Viewer) -> ParameterSetOut:
+def get_parameter_set(name: str, _: Viewer) -> ParameterSetOut:
     ps = _load(name)
     return ParameterSetOut(name=name, sha256=ps.sha256, components=sorted(ps.values), overlaid=list(ps.overlaid),
                            values=ps.values)

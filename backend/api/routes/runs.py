@@ -12,7 +12,18 @@ from sqlalchemy import select
 from backend import auth
 from backend.api.deps import DB, CsvQuery, Downloader, Manager, Operator, TicketKey, Viewer, ticket_query
 from backend.db import OperatorAction, RunRow
-from backend.schemas import ActionOut, RunDetail, RunIn, RunOut, RunWaited, SetIn, StopOut, TicketIn, TicketOut
+from backend.schemas import (
+    ActionOut,
+    RunDetail,
+    RunIn,
+    RunOut,
+    RunState,
+    RunWaited,
+    SetIn,
+    StopOut,
+    TicketIn,
+    TicketOut,
+)
 from backend.services import catalog, exports
 from rt_worker.worker.contract import RUN_ACTIVE as ACTIVE
 from rt_worker.worker.contract import RUN_ENDED as ENDED
@@ -66,8 +77,9 @@ def start_run(item: RunIn, db: DB, manager: Manager, who: Operator) -> RunOut:
 
 @router.get("/runs", response_model=list[RunOut], summary="The run archive, newest first")
 def list_runs(db: DB, manager: Manager, _: Viewer,
-              scenario: str | None = None, state: str | None = None, clock: Literal["realtime", "batch"] | None = None,
-              started_by: str | None = None, since: datetime | None = None, until: datetime | None = None,
+              scenario: str | None = None, state: RunState | None = None,
+              clock: Literal["realtime", "batch"] | None = None, started_by: str | None = None,
+              since: datetime | None = None, until: datetime | None = None,
               limit: Annotated[int, Query(ge=1, le=1000)] = 100, offset: Annotated[int, Query(ge=0, le=2**62)] = 0):
     q = select(RunRow).order_by(RunRow.created_at.desc())
     for col, value in ((RunRow.scenario_name, scenario), (RunRow.state, state), (RunRow.clock, clock),
@@ -114,7 +126,7 @@ def _read(manager, run_id: str) -> RunDetail:
 
 
 @router.get("/runs/{run_id}/actions", response_model=list[ActionOut], summary="Who did what to the run")
-def run_actions(run_id: str, db: DB, _: Viewer) -> list[OperatorAction]:
+def list_run_actions(run_id: str, db: DB, _: Viewer) -> list[OperatorAction]:
     _get(db, run_id)
     return list(db.scalars(select(OperatorAction).where(OperatorAction.run_id == run_id).order_by(OperatorAction.id)))
 
@@ -130,7 +142,7 @@ def stop_run(run_id: str, db: DB, manager: Manager, who: Operator) -> StopOut:
              description="Overrides the schedule's value from now on ("
                          + ", ".join(f"{v.name} {v.low:g}..{v.high:g} [{v.unit}]" for v in SETTABLE.values())
                          + "; GET /api/contract lists them).")
-def set_value(run_id: str, item: SetIn, db: DB, manager: Manager, who: Operator) -> SetIn:
+def set_run_value(run_id: str, item: SetIn, db: DB, manager: Manager, who: Operator) -> SetIn:
     _get(db, run_id)
     return SetIn(**manager.set_value(run_id, item.name, item.value, who.name))
 
@@ -158,7 +170,7 @@ def _archived(run_id: str, db: DB) -> Path:
              description="The URL carries `?ticket=` (signed by the server, good for this file and, for a CSV, "
                          "this rate and these channels, for a few minutes, while your token is valid) instead "
                          "of your token: URLs end up in browser and shell history.")
-def make_ticket(run_id: str, item: TicketIn, who: Viewer, key: TicketKey,
+def create_ticket(run_id: str, item: TicketIn, who: Viewer, key: TicketKey,
                 _: Annotated[Path, Depends(_archived)]) -> TicketOut:  # after the token: no run ids for strangers
     csv = exports.csv_request(item.rate_hz, None if item.channels is None else ",".join(item.channels), "body")
     query = ticket_query(item.kind, csv)
@@ -174,7 +186,7 @@ def make_ticket(run_id: str, item: TicketIn, who: Viewer, key: TicketKey,
                         + exports.RESAMPLING,
             response_class=FileResponse,
             responses={200: {"content": {"application/octet-stream": {}, "text/csv": {}}}, 409: {}})
-async def download(run_id: str, kind: Literal["mcap", "rrd", "mf4", "csv"], csv: CsvQuery, _: Downloader,
+async def download_run_file(run_id: str, kind: Literal["mcap", "rrd", "mf4", "csv"], csv: CsvQuery, _: Downloader,
                    mcap: Annotated[Path, Depends(_archived)]):  # after the caller: no run ids for strangers
     name, media = FILES[kind]
     path = mcap.with_name(name)

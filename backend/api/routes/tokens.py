@@ -11,7 +11,7 @@ me_router = APIRouter(tags=["tokens"])
 
 
 @me_router.get("/me", response_model=Me, summary="Who this token is: name and role (what the console may offer)")
-def me(who: Viewer) -> Me:
+def get_me(who: Viewer) -> Me:
     return Me(name=who.name, role=who.role)
 
 
