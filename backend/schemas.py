@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import enum
 from datetime import datetime
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from rt_worker.worker.contract import RunState, SettableName
+from rt_worker.worker.contract import RUN_STATES, SettableName
+
+# a named enum (one schema component, one type in a generated client) of the contract's run states, not a copy
+RunState = enum.StrEnum("RunState", {state: state for state in RUN_STATES})
 
 
 class Strict(BaseModel):
@@ -49,6 +53,8 @@ class SignalOut(BaseModel):
     unit: str
     topic: str
     description: str
+    discrete: bool = Field(description="values from a set (gear, phase, mode, flag): held between samples, never "
+                                       "interpolated (rt_worker/signals.py)")
 
 
 class ParameterSetSummary(BaseModel):
@@ -146,6 +152,11 @@ class RunOut(BaseModel):
 
 class RunDetail(RunOut):
     scenario: dict
+
+
+class RunWaited(RunDetail):
+    ended: bool = Field(description="true: the run has ended (state is one of the ended states); false: the "
+                                    "timeout passed first and the run is still active")
 
 
 class StopOut(BaseModel):

@@ -1,4 +1,5 @@
 import asyncio
+import contextlib
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Annotated, Literal
@@ -11,12 +12,25 @@ from sqlalchemy import select
 from backend import auth
 from backend.api.deps import DB, CsvQuery, Downloader, Manager, Operator, TicketKey, Viewer, ticket_query
 from backend.db import OperatorAction, RunRow
-from backend.schemas import ActionOut, RunDetail, RunIn, RunOut, SetIn, StopOut, TicketIn, TicketOut
+from backend.schemas import (
+    ActionOut,
+    RunDetail,
+    RunIn,
+    RunOut,
+    RunState,
+    RunWaited,
+    SetIn,
+    StopOut,
+    TicketIn,
+    TicketOut,
+)
 from backend.services import catalog, exports, rerun_sink
 from rt_worker.worker.contract import RUN_ACTIVE as ACTIVE
+from rt_worker.worker.contract import RUN_ENDED as ENDED
 from rt_worker.worker.contract import SETTABLE
 
 router = APIRouter(tags=["runs"])
+MAX_WAIT_S = 600.0  # one wait request at most: below the idle timeouts of common proxies; a client asks again
 FILES = {"mcap": ("run.mcap", "application/octet-stream"), "rrd": ("run.rrd", "application/octet-stream"),
          "mf4": ("run.mf4", "application/octet-stream"), "csv": ("run.csv", "text/csv")}
 
@@ -41,8 +55,8 @@ def _get(db, run_id: str) -> RunRow:
 
 @router.post("/runs", response_model=RunOut, status_code=201, summary="Start a run",
              description="Loads the scenario on the worker and starts it; answers at once with the run's id and "
-                         "state 'loading'. Poll GET /api/runs/{id} (or watch WS /api/live) for its state; once it "
-                         "ended, `summary` has the fields of `til sim --json`. One run at a time: 409 while "
+                         "state 'loading'. GET /api/runs/{id}/wait answers when it ends (or watch WS /api/live); "
+                         "once it ended, `summary` has the fields of `til sim --json`. One run at a time: 409 while "
                          "another is active, and while an e-stop is latched.",
              responses={409: {"description": "a run is active, or the e-stop is latched"},
                         503: {"description": "no worker"}, 507: {"description": "not enough free disk"}})
@@ -63,8 +77,9 @@ def start_run(item: RunIn, db: DB, manager: Manager, who: Operator) -> RunOut:
 
 @router.get("/runs", response_model=list[RunOut], summary="The run archive, newest first")
 def list_runs(db: DB, manager: Manager, _: Viewer,
-              scenario: str | None = None, state: str | None = None, clock: Literal["realtime", "batch"] | None = None,
-              started_by: str | None = None, since: datetime | None = None, until: datetime | None = None,
+              scenario: str | None = None, state: RunState | None = None,
+              clock: Literal["realtime", "batch"] | None = None, started_by: str | None = None,
+              since: datetime | None = None, until: datetime | None = None,
               limit: Annotated[int, Query(ge=1, le=1000)] = 100, offset: Annotated[int, Query(ge=0, le=2**62)] = 0):
     q = select(RunRow).order_by(RunRow.created_at.desc())
     for col, value in ((RunRow.scenario_name, scenario), (RunRow.state, state), (RunRow.clock, clock),
@@ -83,8 +98,35 @@ def get_run(run_id: str, db: DB, manager: Manager, _: Viewer) -> RunDetail:
     return _out(_get(db, run_id), manager, RunDetail)
 
 
+@router.get("/runs/{run_id}/wait", response_model=RunWaited, summary="Wait for a run to end",
+            description="Answers when the run ends, or when `timeout_s` has passed, whichever comes first, with the "
+                        "run as GET /api/runs/{id} gives it and `ended` saying which (an ended run answers at once). "
+                        f"timeout_s: 0 to {MAX_WAIT_S:g} s; ask again for longer. Woken by the run's state changes, "
+                        "not by polling.")
+async def wait_run(run_id: str, db: DB, manager: Manager, _: Viewer,
+                   timeout_s: Annotated[float, Query(ge=0, le=MAX_WAIT_S, allow_inf_nan=False,
+                                                     description=f"seconds to wait at most, 0..{MAX_WAIT_S:g}")] = 30.0,
+                   ) -> RunWaited:
+    db.close()  # after the caller is known: a waiting request holds no catalog connection
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout_s
+    while True:
+        change = manager.watch.next_change()  # before the read: a change filed during it still wakes us
+        run = await asyncio.to_thread(_read, manager, run_id)
+        left = deadline - loop.time()
+        if run.state in ENDED or left <= 0:
+            return RunWaited(**run.model_dump(), ended=run.state in ENDED)
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(change.wait(), left)
+
+
+def _read(manager, run_id: str) -> RunDetail:
+    with manager.db.sessions() as s:
+        return _out(_get(s, run_id), manager, RunDetail)
+
+
 @router.get("/runs/{run_id}/actions", response_model=list[ActionOut], summary="Who did what to the run")
-def run_actions(run_id: str, db: DB, _: Viewer) -> list[OperatorAction]:
+def list_run_actions(run_id: str, db: DB, _: Viewer) -> list[OperatorAction]:
     _get(db, run_id)
     return list(db.scalars(select(OperatorAction).where(OperatorAction.run_id == run_id).order_by(OperatorAction.id)))
 
@@ -100,7 +142,7 @@ def stop_run(run_id: str, db: DB, manager: Manager, who: Operator) -> StopOut:
              description="Overrides the schedule's value from now on ("
                          + ", ".join(f"{v.name} {v.low:g}..{v.high:g} [{v.unit}]" for v in SETTABLE.values())
                          + "; GET /api/contract lists them).")
-def set_value(run_id: str, item: SetIn, db: DB, manager: Manager, who: Operator) -> SetIn:
+def set_run_value(run_id: str, item: SetIn, db: DB, manager: Manager, who: Operator) -> SetIn:
     _get(db, run_id)
     return SetIn(**manager.set_value(run_id, item.name, item.value, who.name))
 
@@ -128,7 +170,7 @@ def _archived(run_id: str, db: DB) -> Path:
              description="The URL carries `?ticket=` (signed by the server, good for this file and, for a CSV, "
                          "this rate and these channels, for a few minutes, while your token is valid) instead "
                          "of your token: URLs end up in browser and shell history.")
-def make_ticket(run_id: str, item: TicketIn, who: Viewer, key: TicketKey,
+def create_ticket(run_id: str, item: TicketIn, who: Viewer, key: TicketKey,
                 _: Annotated[Path, Depends(_archived)]) -> TicketOut:  # after the token: no run ids for strangers
     csv = exports.csv_request(item.rate_hz, None if item.channels is None else ",".join(item.channels), "body")
     query = ticket_query(item.kind, csv)
@@ -140,10 +182,11 @@ def make_ticket(run_id: str, item: TicketIn, who: Viewer, key: TicketKey,
 @router.get("/runs/{run_id}/{kind}", summary="Download the run's MCAP archive, rerun recording, or an MF4/CSV export",
             description="With the bearer token, or a `ticket` from POST /api/runs/{id}/tickets. Exports are made "
                         "on the first request (one file per distinct CSV rate and channel set), in worker "
-                        "processes of their own; the request waits for it without holding a thread.",
+                        "processes of their own; the request waits for it without holding a thread. CSV: "
+                        + exports.RESAMPLING,
             response_class=FileResponse,
             responses={200: {"content": {"application/octet-stream": {}, "text/csv": {}}}, 409: {}})
-async def download(run_id: str, kind: Literal["mcap", "rrd", "mf4", "csv"], csv: CsvQuery, _: Downloader,
+async def download_run_file(run_id: str, kind: Literal["mcap", "rrd", "mf4", "csv"], csv: CsvQuery, _: Downloader,
                    mcap: Annotated[Path, Depends(_archived)]):  # after the caller: no run ids for strangers
     name, media = FILES[kind]
     path = mcap.with_name(name)
