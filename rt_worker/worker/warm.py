@@ -127,7 +127,9 @@ def _sim_dispatchers() -> list:
 
 def _worker_dispatchers() -> list:
     from rt_worker import safety
-    return [safety.begin]
+    from rt_worker.worker import paced
+
+    return [paced.run_paced, safety.begin]   # (run_paced: the sim entry point compiled it; _warm calls it paced)
 
 
 def _bench_server_dispatchers() -> list:
