@@ -1,18 +1,5 @@
-"""Exports of a run archive (backend/services/archive.py): ASAM MDF 4.10 and CSV.
-
-MF4 (`export_mf4`)
-* One channel group per trace topic, acquisition name `/til/<topic>`, its own time master `time` [s]
-  (sim time, exactly tick * 250e-6), float64 channels with the unit and description (as the channel
-  comment) of the signal schema rt_worker/signals.py; group comment "TiL topic <topic> at <rate> Hz".
-* Group `/til/events` (if any): channel `event`, the event as a JSON string, at the event's log time.
-* Group `/til/can` (if any, include_can): frame_id, direction (1 TX, 0 RX seen by the ECU), dlc, data
-  (uint8[8] array channel), at tick * 250e-6. Plain channels, not the ASAM bus-logging format.
-* Header: start time = the archive's start_time_ns (UTC); comment = an HDcomment whose TX names the run
-  and whose common_properties hold the til.run and til.summary metadata records as trees.
-* Memory: the trace is read and appended in windows of sim time (MDF.append for a topic's first
-  window, MDF.extend after); asammdf writes the appended samples to its temporary file, so the trace
-  part stays bounded (measured: the same peak RSS for 60 s and 180 s archives). Events and CAN frames
-  are read whole (an FTP-75's 750k frames: some tens of MB).
+"""Exports of a run archive (backend/services/archive.py): CSV here, ASAM MDF 4.10 in exports_mf4.py (its
+layout: CAN as bus logging, value-to-text tables, events as MDF events), and the backend's cache of both.
 
 CSV (`export_csv`)
 * One header line `time_s,<channel>,...` (channel names carry their units), one row per grid time
@@ -46,19 +33,15 @@ import contextlib
 import csv
 import hashlib
 import io
-import json
 import multiprocessing
 import os
 import tempfile
 import threading
-import xml.etree.ElementTree as ET
 from collections.abc import Callable
 from concurrent.futures.process import BrokenProcessPool
-from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
-from asammdf import MDF, Signal
 
 from backend.services import archive
 from rt_worker.signals import NAMES, by_name
@@ -71,74 +54,6 @@ RESAMPLING = ("Every topic is resampled onto the rate_hz grid: continuous channe
               "/api/signals: gear, shift phase, modes, flags) held from the earlier sample, so they only take values "
               "that occurred; at the run's ends a slow topic's nearest sample is held for up to one of its sample "
               "periods. A cell is empty only inside a gap of the archive (dropped blocks). No anti-alias filter.")
-
-
-def _describe(name: str) -> tuple[str, str]:
-    try:
-        s = by_name(name)
-        return s.unit, s.description
-    except KeyError:  # a channel an older schema had
-        return "", ""
-
-
-def _header_comment(meta: dict[str, dict[str, str]], source: str) -> str:
-    root = ET.Element("HDcomment")
-    run = meta.get("til.run", {})
-    ET.SubElement(root, "TX").text = f"TiL run {run.get('run_id', '')} exported from {source}".replace("  ", " ")
-    common = ET.SubElement(root, "common_properties")
-    for name, record in meta.items():
-        tree = ET.SubElement(common, "tree", name=name)
-        for k, v in record.items():
-            ET.SubElement(tree, "e", name=k).text = v
-    return ET.tostring(root, encoding="unicode")
-
-
-def export_mf4(mcap_path, out_path, *, include_can: bool = True, include_events: bool = True,
-               compression: int = 2) -> Path:
-    """MDF 4.10 file at out_path (overwritten). compression as asammdf's save: 0 none, 1 deflate,
-    2 transposed deflate (the default: about half the size of the MCAP archive, ~7 % slower than 0)."""
-    meta = archive.read_metadata(mcap_path)  # NotAnArchiveError for anything else
-    layout = archive.topic_layout(mcap_path)
-    mdf = MDF(version="4.10")
-    try:
-        start_ns = int(meta["til.run"]["start_time_ns"])
-        mdf.header.start_time = datetime.fromtimestamp(start_ns / 1e9, UTC)
-        mdf.header.comment = _header_comment(meta, Path(mcap_path).name)
-        groups: dict[str, int] = {}
-        for window in archive.iter_topics(mcap_path, window_s=WINDOW_S):
-            for topic, a in window.items():
-                names = list(a.dtype.names[1:])
-                if topic not in groups:
-                    sigs = [Signal(np.ascontiguousarray(a[n]), a["time_s"], name=n, unit=_describe(n)[0],
-                                   comment=_describe(n)[1]) for n in names]
-                    rate = layout.get(topic, ("?",))[0]
-                    mdf.append(sigs, acq_name=archive.topic_path(topic), comment=f"TiL topic {topic} at {rate} Hz",
-                               common_timebase=True)
-                    groups[topic] = len(mdf.groups) - 1
-                else:
-                    mdf.extend(groups[topic], [(a["time_s"], None), *[(np.ascontiguousarray(a[n]), None)
-                                                                      for n in names]])
-        if include_events:
-            events = archive.read_events(mcap_path, with_times=True)
-            if events:
-                t = np.array([e[0] for e in events])
-                text = np.array([json.dumps(e[1]).encode() for e in events])
-                mdf.append([Signal(text, t, name="event", comment="TiL event as JSON", encoding="utf-8")],
-                           acq_name=archive.EVENTS_TOPIC, comment="TiL events")
-        if include_can:
-            can = archive.read_can(mcap_path)
-            if len(can):
-                can = can[np.argsort(can["tick"], kind="stable")]
-                t = can["time_s"]
-                mdf.append([Signal(can["frame_id"], t, name="frame_id", comment="CAN arbitration id"),
-                            Signal(can["direction"].astype(np.uint8), t, name="direction",
-                                   comment="1 TX, 0 RX, as seen by the ECU node"),
-                            Signal(can["dlc"], t, name="dlc", comment="data length code"),
-                            Signal(can["data"], t, name="data", comment="payload bytes")],
-                           acq_name=archive.CAN_TOPIC, comment="TiL CAN frames", common_timebase=True)
-        return Path(mdf.save(out_path, overwrite=True, compression=compression))
-    finally:
-        mdf.close()
 
 
 def _select(layout, channels) -> tuple[list[str], dict[str, list[tuple[int, str]]]]:
@@ -326,6 +241,8 @@ def _write_csv(mcap, rate_hz, channels, out) -> None:
 
 
 def _write_mf4(mcap, out) -> None:
+    from backend.services.exports_mf4 import export_mf4  # here: exports_mf4 imports this module (WINDOW_S)
+
     export_mf4(mcap, out)
 
 

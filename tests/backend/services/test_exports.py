@@ -5,12 +5,15 @@ import io
 import json
 import xml.etree.ElementTree as ET
 
+import cantools
 import numpy as np
 import pytest
 from asammdf import MDF
+from asammdf.blocks import v4_constants as v4c
 
-from backend.services import archive, exports
+from backend.services import archive, exports, exports_mf4
 from rt_worker.signals import CH, N_CHANNELS, NAMES, by_name
+from rt_worker.worker.can_bus import DBC
 from rt_worker.worker.can_bus import TRACE_DTYPE as CAN_DTYPE
 
 # the rates these tests were written for, pinned so that a change of the product's defaults does not change
@@ -68,31 +71,125 @@ def arch(tmp_path):
 def test_mf4_reads_back_equal_to_the_archive(arch, tmp_path, monkeypatch):
     path, rows, kept, frames = arch
     monkeypatch.setattr(exports, "WINDOW_S", 0.1)  # many windows: MDF.append once, then .extend per window
-    out = exports.export_mf4(path, tmp_path / "run.mf4")
+    out = exports_mf4.export_mf4(path, tmp_path / "run.mf4")
     topics = archive.read_topics(path)
     with MDF(out) as mdf:
         assert mdf.version == "4.10"
         groups = {g.channel_group.acq_name: i for i, g in enumerate(mdf.groups)}
-        assert set(groups) == {archive.topic_path(t) for t in archive.TOPICS} | {"/til/events", "/til/can"}
+        assert set(groups) == {archive.topic_path(t) for t in archive.TOPICS} | {"CAN"}
         for topic, a in topics.items():
             gi = groups[archive.topic_path(topic)]
             for name in a.dtype.names[1:]:
-                sig = mdf.get(name, group=gi)
+                sig = mdf.get(name, group=gi, raw=True)  # raw: the numbers under a value-to-text table
                 assert bits_equal(sig.samples, a[name]) and bits_equal(sig.timestamps, a["time_s"]), name
                 assert sig.unit == by_name(name).unit and sig.comment == by_name(name).description
-        ev = mdf.get("event", group=groups["/til/events"])
-        assert [json.loads(s) for s in ev.samples] == archive.read_events(path)
-        assert ev.timestamps[0] == pytest.approx(rows[1500, CH.time_s])  # the gap event first, at its block
-        can = groups["/til/can"]
-        assert np.array_equal(mdf.get("frame_id", group=can).samples, frames["frame_id"])
-        assert np.array_equal(mdf.get("data", group=can).samples, frames["data"])
-        assert bits_equal(mdf.get("dlc", group=can).timestamps, frames["tick"] * 250e-6)
+        # events: MDF event blocks at their log time, the event as JSON in the comment's TX (lossless)
+        events = archive.read_events(path, with_times=True)
+        assert [json.loads(ET.fromstring(e.comment).find("TX").text) for e in mdf.events] == [e for _, e in events]
+        assert [e.value for e in mdf.events] == [t for t, _ in events]
+        assert mdf.events[0].value == pytest.approx(rows[1500, CH.time_s])  # the gap event first, at its block
+        assert mdf.events[1].name == "state: from=ready, to=running"
+        assert [e.event_type for e in mdf.events] == [v4c.EVENT_TYPE_MARKER] * 2
+        # CAN: the bus-logging CAN_DataFrame structure
+        can = groups["CAN"]
+        cg = mdf.groups[can].channel_group
+        assert cg.flags & v4c.FLAG_CG_BUS_EVENT and cg.acq_source.bus_type == v4c.BUS_TYPE_CAN
+        assert np.array_equal(mdf.get("CAN_DataFrame.ID", group=can).samples, frames["frame_id"])
+        assert np.array_equal(mdf.get("CAN_DataFrame.DataBytes", group=can).samples, frames["data"])
+        assert np.array_equal(mdf.get("CAN_DataFrame.Dir", group=can).samples, frames["direction"])
+        assert bits_equal(mdf.get("CAN_DataFrame.DLC", group=can).timestamps, frames["tick"] * 250e-6)
         comment = ET.fromstring(mdf.header.comment)
         run = {e.get("name"): e.text for e in comment.find(".//tree[@name='til.run']")}
         assert run["scenario"] == "synthetic" and run["run_id"] == "r7"
         summary = {e.get("name"): e.text for e in comment.find(".//tree[@name='til.summary']")}
         assert json.loads(summary["summary"]) == {"shifts": 2} and summary["end_state"] == "completed"
         assert mdf.header.start_time.timestamp() == 1_700_000_000
+
+
+# the trace channels a frame sent on tick k carries as the trace has them at tick k (the others, set in the
+# model half of tick k, are in the row stamped at its end: pedal, torque cut, turbine speed)
+SAME_TICK_AS_THE_FRAME = ("engine_speed_rpm", "gear_request", "selector", "gear", "shift_phase", "lockup_state",
+                          "torque_reduction_request")
+
+
+@pytest.fixture(scope="module")
+def real_run(tmp_path_factory):
+    """5.5 s of shift-quality on the stepped clock (its CAN frames go into the archive), archived at 4 kHz for
+    every topic (a trace sample on every frame's tick): launch in 1st gear, the 1-2 upshift through every
+    phase, exported to MF4."""
+    from backend.services.record import ArchivePublisher
+    from rt_worker import scenario
+    from rt_worker.worker.runner import StateMachine, WorkerRun
+
+    folder = tmp_path_factory.mktemp("real")
+    path = folder / "run.mcap"
+    writer = archive.ArchiveWriter(path, {"run_id": "real"}, {t: 4000 for t in archive.TOPICS},
+                                   start_time_ns=1_700_000_000 * 10**9, first_seq=0)
+    pub = ArchivePublisher(writer)
+    run = WorkerRun(scenario.load("shift-quality"), "stepped", "inprocess", 5.5, publisher=pub,
+                    machine=StateMachine(on_event=pub.publish_event))
+    try:
+        summary = run.run()
+    finally:
+        run.close()
+    writer.close(summary, summary.get("state"))
+    return path, exports_mf4.export_mf4(path, folder / "run.mf4")
+
+
+def test_mf4_can_decoded_with_the_dbc_through_asammdf_equals_the_frames_and_the_trace(real_run):
+    """The MF4 CAN decoded with the DBC through asammdf: ECU and TCU signals equal to the trace."""
+    path, out = real_run
+    db = cantools.database.load_file(str(DBC))
+    frames = archive.read_can(path)
+    trace = {n: a for a in archive.read_topics(path).values() for n in a.dtype.names[1:]}
+    trace_name = {v: k for k, v in exports_mf4.DBC_SIGNAL.items()}
+    compared = set()
+    with MDF(out) as mdf, mdf.extract_bus_logging({"CAN": [(DBC, 0)]}) as decoded:
+        for message in db.messages:  # both directions: the ECU's frames (Tx) and the TCU's (Rx)
+            sent = frames[frames["frame_id"] == message.frame_id]
+            assert len(sent) > 500, message.name  # 10 ms cyclic over 5.5 s
+            values = [message.decode(bytes(d), decode_choices=False) for d in sent["data"]]
+            texts = [message.decode(bytes(d)) for d in sent["data"]]
+            for s in message.signals:
+                got = decoded.get(s.name)  # physical values as the DBC scales them, or its VAL_ texts
+                assert bits_equal(got.timestamps, sent["tick"] * 250e-6), s.name
+                physical = got.samples
+                if s.choices:  # (gear_actual raw 2: "1")
+                    assert list(got.samples) == [str(v[s.name]).encode() for v in texts], s.name
+                    physical = decoded.get(s.name, raw=True).samples.astype(float) * s.scale + s.offset
+                assert np.array_equal(physical, [v[s.name] for v in values]), s.name
+                name = trace_name.get(s.name, s.name)
+                if name in SAME_TICK_AS_THE_FRAME:
+                    a = trace[name]
+                    t = got.timestamps[got.timestamps >= a["time_s"][0]]  # (a tick-0 frame: before the trace)
+                    at = np.searchsorted(a["time_s"], t)
+                    assert bits_equal(a["time_s"][at], t)  # a trace sample on every later frame's tick
+                    err = np.abs(physical[-len(t):] - a[name][at])
+                    assert err.max() <= s.scale / 2, s.name  # equal within the DBC's resolution
+                    compared.add(name)
+        assert set(SAME_TICK_AS_THE_FRAME) == compared
+        assert set(decoded.get("gear_actual").samples) == {b"1", b"2"}  # the upshift is in it, every phase of it
+        assert set(decoded.get("shift_phase").samples) == {b"none", b"fill", b"torque_phase", b"inertia_phase", b"end"}
+        assert np.ptp(decoded.get("engine_speed_rpm").samples) > 500.0
+
+
+def test_mf4_discrete_channels_read_back_as_the_dbcs_value_texts(real_run):
+    path, out = real_run
+    with MDF(out) as mdf:
+        tables = {c.name for g in mdf.groups for c in g.channels if c.conversion is not None
+                  and c.conversion.conversion_type == v4c.CONVERSION_TYPE_TABX}
+        assert tables == {"gear", "gear_request", "selector", "shift_phase", "lockup_state"}
+        for name, value, text in (("gear", 2.0, b"2"), ("gear", 1.0, b"1"), ("shift_phase", 3.0, b"inertia_phase"),
+                                  ("shift_phase", 0.0, b"none"), ("selector", 3.0, b"D"),
+                                  ("lockup_state", 0.0, b"open")):
+            raw, shown = mdf.get(name, raw=True), mdf.get(name)
+            assert (raw.samples == value).any(), (name, value)
+            assert set(shown.samples[raw.samples == value]) == {text}, (name, value)
+        # the physical values (raw * factor + offset), not the DBC's raw ones: gear -1 R, 0 N (raw 0 R, 1 N)
+        gear = mdf.get("gear", raw=True).conversion
+        assert list(gear.convert(np.array([-1.0, 0.0, 6.0]))) == [b"R", b"N", b"6"]
+        lockup = mdf.get("lockup_state", raw=True).conversion
+        assert list(lockup.convert(np.array([1.0, 2.0]))) == [b"slipping", b"locked"]
 
 
 def read_csv(text):
@@ -176,7 +273,7 @@ def test_csv_and_mf4_refuse_bad_arguments_and_foreign_files(arch, tmp_path):
     with pytest.raises(archive.NotAnArchiveError):
         exports.export_csv(junk, tmp_path / "x.csv")
     with pytest.raises(archive.NotAnArchiveError):
-        exports.export_mf4(junk, tmp_path / "x.mf4")
+        exports_mf4.export_mf4(junk, tmp_path / "x.mf4")
     assert not (tmp_path / "x.csv").exists() and not (tmp_path / "x.mf4").exists()
 
 
