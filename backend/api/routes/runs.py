@@ -6,7 +6,7 @@ from typing import Annotated, Literal
 from urllib.parse import parse_qsl, quote, urlencode
 
 from fastapi import APIRouter, Depends, HTTPException, Query
-from fastapi.responses import FileResponse
+from fastapi.responses import FileResponse, HTMLResponse
 from sqlalchemy import select
 
 from backend import auth
@@ -24,7 +24,7 @@ from backend.schemas import (
     TicketIn,
     TicketOut,
 )
-from backend.services import catalog, exports, rerun_sink
+from backend.services import catalog, exports, report, rerun_sink
 from rt_worker.worker.contract import RUN_ACTIVE as ACTIVE
 from rt_worker.worker.contract import RUN_ENDED as ENDED
 from rt_worker.worker.contract import SETTABLE
@@ -163,6 +163,20 @@ def _archived(run_id: str, db: DB) -> Path:
     # whole pool (15) and every other request timed out after 30 s with a 500
     db.close()
     return path
+
+
+# before /runs/{run_id}/{kind}, which would take "report" for a file kind (a 422)
+@router.get("/runs/{run_id}/report", response_class=HTMLResponse, summary="The run's report, to read or print",
+            description="One self-contained HTML page (inline CSS and SVG plots) that prints to PDF on A4: the run, "
+                        "its parameter set (sha256) and software version, summary, validity results, events and "
+                        "plots of the main channels from its archive.",
+            responses={404: {"description": "no such run, or it has no archive"},
+                       409: {"description": "the run is still active"}})
+def get_run_report(run_id: str, db: DB, _: Viewer) -> HTMLResponse:
+    row = _get(db, run_id)
+    mcap = _archive(row)
+    db.close()  # the row's fields are loaded: no catalog connection while the archive is read
+    return HTMLResponse(report.build(row, mcap))
 
 
 @router.post("/runs/{run_id}/tickets", response_model=TicketOut, status_code=201,
