@@ -507,6 +507,35 @@ def test_finished_run_in_the_archive_with_summary_and_downloads(console, backend
     expect(row).to_have_count(1)
 
 
+def test_report_opens_from_the_runs_view_in_a_new_tab_and_prints_to_pdf(console, backend):
+    api = backend.client()
+    r = api.post("/api/runs", json={"scenario": "ftp75", "clock": "batch", "duration_s": 30})
+    assert r.status_code == 201, r.text
+    run_id = r.json()["id"]
+    assert backend.wait_run(run_id)["state"] == "finished"
+    c = console("viewer", "runs")
+    page = c.page
+    page.locator(f'#rn-table tr[data-run="{run_id}"]').click()
+    with c.context.expect_page() as opened:
+        page.click("#rn-report")
+    report = opened.value
+    report.on("pageerror", lambda e: c.errors.append(str(e)))
+    figures = report.locator("section#plots figure svg")
+    expect(figures).to_have_count(4, timeout=60_000)  # the tab shows "Making the report…" until the page is in
+    assert report.url.startswith("blob:") and report.title() == f"Run report {run_id}"
+    expect(report.locator("section#identity")).to_contain_text(api.get(f"/api/runs/{run_id}").json()["parameter_set_sha256"])
+    report.emulate_media(media="print")
+    for i in range(4):  # laid out on the printed page, not just present
+        box = figures.nth(i).bounding_box()
+        assert box is not None and box["width"] > 300 and box["height"] > 80, (i, box)
+    pdf = report.pdf(format="A4", print_background=True)
+    assert pdf.startswith(b"%PDF")
+    pages = len(re.findall(rb"/Type\s*/Page\b", pdf))
+    assert pages >= 5, pages  # a section a page: run, summary, validity, events, plots
+    (SHOTS.parent / "report.pdf").write_bytes(pdf)
+    report.close()
+
+
 def test_viewer_is_not_offered_start_or_edit_controls(console, backend):
     c = console("viewer")
     page = c.page

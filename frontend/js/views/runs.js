@@ -1,7 +1,7 @@
 // The run archive: filters (scenario, result, clock, dates, who), a run's summary (cycle validity, driveline
-// validity, shifts, slip, timing, safety, events), plots of its recorded data from the CSV export (drag to zoom), the
-// downloads and the rerun command. A download or the rerun link gets a short-lived ticket for its one file
-// when it is used (api.js ticketUrl), never the token.
+// validity, shifts, slip, timing, safety, events), plots of its recorded data from the CSV export (drag to zoom), its
+// printable report, the downloads and the rerun command. A download or the rerun link gets a short-lived ticket for
+// its one file when it is used (api.js ticketUrl), never the token.
 
 import { api, ticketUrl } from "../api.js";
 import { staticPlot } from "../charts.js";
@@ -148,6 +148,8 @@ async function open(id) {
   if (Object.keys(dl).length) {
     const labels = { mcap: "MCAP archive", rrd: "rerun recording (.rrd)", mf4: "MF4 (ASAM MDF)", csv: "CSV (100 Hz)" };
     const dlMsg = el("div", { class: "msg", hidden: true });
+    box.append(el("div", { class: "buttons" }, el("button", { type: "button", id: "rn-report", class: "primary",
+      title: "the run's report in a new tab, to read, print or save as PDF", onclick: () => openReport(r.id, dlMsg) }, "Report")));
     box.append(el("h3", {}, "Downloads"), el("div", { class: "buttons", id: "rn-downloads" },
       ...Object.entries(dl).map(([k, path]) => el("a", { href: path, download: `${r.id}.${k}`, dataset: { kind: k },
         onclick: (e) => { e.preventDefault(); download(r.id, k, dlMsg); } }, labels[k] || k))), dlMsg);
@@ -193,6 +195,23 @@ async function download(runId, kind, msg) {
     a.remove();
   } catch (e) {
     showError(msg, e, `${kind}: `);
+  }
+}
+
+// The report (GET /api/runs/{id}/report) needs the token, which a new tab's own request would not carry: it is
+// fetched here and shown in the new tab from a blob URL (the page is self-contained: nothing else to fetch).
+async function openReport(runId, msg) {
+  clearMsg(msg);
+  const tab = window.open("", "_blank"); // in the click itself: a tab opened after the await would be a blocked pop-up
+  if (!tab) return showError(msg, new Error("the browser blocked the new tab: allow pop-ups for this console"));
+  tab.document.title = `Run report ${runId}`;
+  tab.document.body.textContent = "Making the report…";
+  try {
+    const html = await api(`/runs/${encodeURIComponent(runId)}/report`);
+    tab.location.href = URL.createObjectURL(new Blob([html], { type: "text/html" }));
+  } catch (e) {
+    tab.close();
+    showError(msg, e, "report: ");
   }
 }
 
