@@ -31,20 +31,20 @@ tr { break-inside: avoid; }
 
 
 def fmt(value, digits: int = 2, unit: str = "") -> str:
-    """A value with its unit; "—" for none, yes/no for a flag."""
+    """A value with its unit, HTML-escaped; "—" for none, yes/no for a flag."""
     if value is None:
         return "—"
     if isinstance(value, bool):
         return "yes" if value else "no"
     if isinstance(value, float):
         value = f"{value:.{digits}f}"
-    return f"{value} {unit}".rstrip()
+    return escape(f"{value} {unit}".rstrip())
 
 
 def _when(t: datetime | float | None) -> str:
     if t is None:
         return "—"
-    t = datetime.fromtimestamp(t, UTC) if isinstance(t, float) else t.astimezone(UTC)
+    t = datetime.fromtimestamp(t, UTC) if isinstance(t, int | float) else t.astimezone(UTC)
     return t.strftime("%Y-%m-%d %H:%M:%S UTC")
 
 
@@ -83,6 +83,13 @@ def _identity(row: RunRow, run_meta: dict, s: dict) -> str:
     return _kv(rows)
 
 
+# a real-time run's pacing (rt_worker/worker/clock.py): (label, key, unit)
+TIMING = (("tick period", "period_us", "µs"), ("tick lateness p50", "p50_us", "µs"),
+          ("tick lateness p99", "p99_us", "µs"), ("tick lateness p99.9", "p999_us", "µs"),
+          ("tick lateness max", "max_us", "µs"), ("work per tick p99", "work_p99_us", "µs"),
+          ("overruns", "overruns", "ticks"), ("stalls over 1 ms", "stalls_over_1ms", ""))
+
+
 def _summary(s: dict) -> str:
     idle, slip, t = s.get("idle") or {}, s.get("max_slip") or {}, s.get("timing") or {}
     ebe = s.get("energy_balance_error")
@@ -100,9 +107,7 @@ def _summary(s: dict) -> str:
             *[(f"energy: {k.replace('_', ' ')}", fmt(v / 1e3, 1, "kJ")) for k, v in (s.get("energy_j") or {}).items()],
             ("input drive at its peak rating", fmt((s.get("input_drive") or {}).get("peak_clipped_s"), 3, "s")),
             ("non-finite values", fmt(s.get("nonfinite")))]
-    rows += [(f"tick lateness {k.removesuffix('_us')}", fmt(v, 0, "µs")) for k, v in t.items() if k.endswith("_us")]
-    if "overruns" in t:
-        rows.append(("overruns", fmt(t["overruns"])))
+    rows += [(label, fmt(t[k], 1 if k == "period_us" else 0, unit)) for label, k, unit in TIMING if k in t]
     return _kv(rows)
 
 
@@ -139,7 +144,7 @@ def _shifts(shifts: list[dict]) -> str:
     if not shifts:
         return "<p class='na'>No shift in this run.</p>"
     head = ("#", "shift", *(f"{h} [{u}]" for h, _, _, u in SHIFT_COLUMNS), "tie-up over limit")
-    rows = [(str(i), f"{sh['kind']} {sh['from']}→{sh['to']}" + ("" if sh["complete"] else " (cut off)"),
+    rows = [(str(i), escape(f"{sh['kind']} {sh['from']}→{sh['to']}") + ("" if sh["complete"] else " (cut off)"),
              *(fmt(sh[k], d) for _, k, d, _ in SHIFT_COLUMNS), _verdict("fail" if sh["tie_up"] else "pass"))
             for i, sh in enumerate(shifts, 1)]
     return _table(head, rows, "small")
@@ -151,7 +156,7 @@ def _unit(channel) -> str:
 
 def _limits(a: dict) -> str:
     """A safety limit (a trip, an alarm) in its channel's unit."""
-    return escape(f"{fmt(a.get('low'))}..{fmt(a.get('high'))} {_unit(a['channel'])}")
+    return f"{fmt(a.get('low'))}..{fmt(a.get('high'), 2, _unit(a['channel']))}"
 
 
 def _safety(s: dict) -> str:
@@ -175,12 +180,12 @@ def _events(events: list[dict]) -> str:
     for e in events:
         if e.get("type") == "summary":  # the summary has its own section
             continue
-        what = f"{e['from']} → {e['to']}" if e.get("type") == "state" else ""
+        what = escape(f"{e['from']} → {e['to']}") if e.get("type") == "state" else ""
         unit = _unit(e.get("channel"))  # an alarm's value and limits are in its channel's unit
-        rest = "; ".join(f"{k}: {fmt(v, 3, unit) if k in ('value', 'low', 'high') else v}"
+        rest = "; ".join(f"{escape(k)}: {fmt(v, 3, unit) if k in ('value', 'low', 'high') else escape(str(v))}"
                          for k, v in e.items() if k not in _EVENT_KEYS)
         rows.append((fmt(e.get("sim_time_s"), 3, "s"), _when(e.get("wall_time")), escape(e.get("type", "?")),
-                     escape(" ".join(p for p in (what, rest) if p))))
+                     " ".join(p for p in (what, rest) if p)))
     return _table(("sim time", "wall clock", "type", "detail"), rows, "small")
 
 
