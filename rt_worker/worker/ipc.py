@@ -28,6 +28,7 @@ import hashlib
 import itertools
 import json
 import time
+from collections import deque
 from collections.abc import Callable
 from typing import Any
 
@@ -181,10 +182,15 @@ def _handle(raw: bytes, handler: Callable[[Command], BaseModel | dict | None]) -
 # ------------------------------------------------------------------------------------------ trace, events
 
 
+MAX_PENDING_EVENTS = 4096   # events waiting for room in a slow receiver's queue (TracePublisher)
+
+
 class TracePublisher:
     """Worker side. PUSH socket (see the module docstring for why not PUB) bound at `address`
-    (default tcp://127.0.0.1:5556, loopback only). Never blocks: a block or event that cannot be queued at once
-    is dropped and counted, and the block seq still advances so the receiver sees the gap.
+    (default tcp://127.0.0.1:5556, loopback only). Never blocks: a block that cannot be queued at once is dropped
+    and counted, and the block seq still advances so the receiver sees the gap. An event is never dropped for a
+    full queue (an e-stop's operator event, a state change: each matters, and they are few): it waits in order,
+    up to MAX_PENDING_EVENTS of them, and goes out before the next message that finds room.
 
     `hwm` bounds the blocks queued in zmq for a slow receiver (the kernel's socket buffers add some more).
     """
@@ -201,6 +207,7 @@ class TracePublisher:
         self._seq = 0
         self.run_id: str | None = None  # stamped on every block and event (the backend's run id)
         self._blocks_sent = self._blocks_dropped = self._events_sent = self._events_dropped = 0
+        self._pending_events: deque[list] = deque()
 
     @property
     def next_seq(self) -> int:
@@ -228,6 +235,7 @@ class TracePublisher:
         # while zmq's I/O thread may still be sending. Plain json.dumps (no default=) reuses the cached encoder.
         if wait_s > 0.0:
             self._sock.poll(int(wait_s * 1000), zmq.POLLOUT)
+        self._flush_events()
         if self._send([b"trace", json.dumps(header).encode(), np.ascontiguousarray(rows)]):
             self._blocks_sent += 1
             return True
@@ -246,14 +254,21 @@ class TracePublisher:
         return False
 
     def publish_event(self, event: dict) -> bool:
-        """Send a state change, alarm or shift event; False when dropped."""
+        """Send a state change, alarm or shift event (now, or once the queue has room: class doc); False only
+        when MAX_PENDING_EVENTS are already waiting and it is dropped."""
         if self.run_id is not None and "run" not in event:
             event = {**event, "run": self.run_id}
-        if self._send([b"event", _dumps(event)]):
+        if len(self._pending_events) >= MAX_PENDING_EVENTS:
+            self._events_dropped += 1
+            return False
+        self._pending_events.append([b"event", _dumps(event)])
+        self._flush_events()
+        return True
+
+    def _flush_events(self) -> None:
+        while self._pending_events and self._send(self._pending_events[0]):
+            self._pending_events.popleft()
             self._events_sent += 1
-            return True
-        self._events_dropped += 1
-        return False
 
     def _send(self, frames: list) -> bool:
         try:
@@ -270,10 +285,17 @@ class TracePublisher:
             "blocks_dropped": self._blocks_dropped,
             "events_sent": self._events_sent,
             "events_dropped": self._events_dropped,
+            "events_pending": len(self._pending_events),
             "seq": self._seq,
         }
 
-    def close(self) -> None:
+    def close(self, wait_s: float = 1.0) -> None:
+        """Give waiting events up to wait_s to leave, then close without lingering (queued blocks for a dead
+        backend must not hold up the worker's exit)."""
+        end = time.monotonic() + wait_s
+        while self._pending_events and time.monotonic() < end:
+            self._sock.poll(50, zmq.POLLOUT)
+            self._flush_events()
         self._sock.close(linger=0)  # queued blocks for a dead backend must not hold up the worker's exit
 
 

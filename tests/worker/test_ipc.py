@@ -358,6 +358,7 @@ def test_no_receiver_drops_are_counted_and_seen_as_a_gap():
             "blocks_dropped": 10000,
             "events_sent": 0,
             "events_dropped": 0,
+            "events_pending": 0,
             "seq": 10000,
         }
         client = WorkerClient(None, trace_address=pub.address)
@@ -388,6 +389,30 @@ def test_stalled_receiver_never_blocks_and_the_gaps_are_the_drops(trace):
     assert client.recv(2.0)[1]["seq"] == 10000
     missing = sorted(set(range(10001)) - set(received) - {10000})
     assert missing == dropped and len(missing) == stats["blocks_dropped"]  # the gaps are exactly the drops
+
+
+def test_an_event_is_not_lost_to_a_full_queue_and_keeps_its_order(trace):
+    """A receiver that reads nothing fills the queue with blocks (dropped, counted); the events published
+    meanwhile (an e-stop's operator event among them) wait and reach it, in order, once it reads again."""
+    pub, client = trace
+    _connect(pub, client)
+    rows = _rows(np.random.default_rng(5), 64, 0.0)
+    _publish_many(pub, rows, 5000)   # the queue is full now
+    sent = pub.stats["events_sent"]
+    for k in range(3):
+        assert pub.publish_event({"type": "operator", "k": k})
+        pub.publish_block(rows)
+    assert pub.stats["events_pending"] == 3 and pub.stats["events_dropped"] == 0
+    got = []
+    deadline = time.monotonic() + 30.0
+    while len(got) < 3 and time.monotonic() < deadline:
+        msg = client.recv(0.2)
+        if msg is None:
+            pub.publish_block(rows)   # the worker's next message takes the waiting events out first
+        elif msg[0] == "event":
+            got.append(msg[1]["k"])
+    assert got == [0, 1, 2]
+    assert pub.stats["events_pending"] == 0 and pub.stats["events_sent"] == sent + 3
 
 
 def test_poll_handles_at_most_max_requests_and_leaves_the_rest_waiting():
