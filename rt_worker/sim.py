@@ -323,7 +323,8 @@ class Simulation:
                                     np.zeros(2, dtype=np.int64), paced.make_link(), handover.make(self.buf.ecu_rx))
         return self._loop_args
 
-    def _run(self, tick0: int, n: int, decim: int, trace, row0: int, part: int, ring, safety_params, prog) -> int:
+    def _run(self, tick0: int, n: int, decim: int, trace, row0: int, part: int, ring, safety_params, prog,
+             can_ring=None) -> int:
         from rt_worker.worker import paced
 
         lp = self._loop()
@@ -333,17 +334,19 @@ class Simulation:
         return paced.run_paced(self.params.model, self.ms, self.prog if prog is None else prog, self.params.bench,
                                self.ps, self.safety if safety_params is None else safety_params, self.safety_state,
                                self.can_e, self.can_t, self.buf, decim, trace, self.row,
-                               lp.ring if ring is None else ring, lp.can_ring, ctl, lp.cmds, lp.lat, lp.lat_bins,
+                               lp.ring if ring is None else ring, lp.can_ring if can_ring is None else can_ring, ctl,
+                               lp.cmds, lp.lat, lp.lat_bins,
                                lp.work_bins, lp.ts, 0, *lp.link, *lp.rx)
 
     def ticks(self, tick0: int, n: int, decim: int, trace: np.ndarray, row0: int, safety_params=None,
-              prog=None) -> tuple[int, int]:
+              prog=None, can_ring: np.ndarray | None = None) -> tuple[int, int]:
         """Up to n whole ticks from tick0, unpaced; every `decim`-th tick goes into trace[row0 + k]. Stops early
         once a safe stop has brought the bench to (measured) rest. Returns (ticks run, rows written). Its safety
-        limits and program unless given (the start pre-roll's)."""
+        limits and program unless given (the start pre-roll's); can_ring (n rows or more): each tick's ECU then
+        TCU CAN signals at row tick % len(can_ring), as the real-time loop keeps them."""
         if n <= 0:
             return 0, 0
-        tick = self._run(tick0, n, decim, trace, row0, PART_ALL, None, safety_params, prog)
+        tick = self._run(tick0, n, decim, trace, row0, PART_ALL, None, safety_params, prog, can_ring)
         from rt_worker.worker import paced
 
         return tick - tick0, int(self._loop().ctl[paced.C_ROWS]) - row0
