@@ -64,14 +64,27 @@ from mcap.records import Channel, Chunk, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
+from backend.services.archive_layout import (
+    BATCH,
+    CDR_HEADER,
+    SAMPLE,
+    NotAnArchiveError,
+    decode_batch,
+    decode_samples,
+    encode_batch,
+    encode_samples,
+    parse_schema,
+    ros2msg_schema,
+    schema_name,
+)
 from rt_worker.signals import N_CHANNELS, SIGNALS, TRACE_DTYPE
 from rt_worker.worker.can_bus import TRACE_DTYPE as CAN_DTYPE
 from rt_worker.worker.contract import TICK_HZ, TICK_PERIOD_S
 
-FORMAT = "til-archive/1"
+FORMAT = "til-archive/2"
+READABLE_FORMATS = ("til-archive/1", FORMAT)  # /1: every trace topic in blocks, read as its schemas say
 TICK_S = TICK_PERIOD_S
 TICK_NS = round(TICK_PERIOD_S * 1e9)
-CDR_HEADER = b"\x00\x01\x00\x00"  # CDR_LE encapsulation, options 0
 
 # Hz per topic, for long cycles (a full FTP-75 ~190 MB): input_dyno (air-gap and shaft torque, crank angle)
 # carries the torque pulse (orders 2/4/6, up to 600 Hz at 6000 rpm), so it keeps the full tick rate; engine
@@ -91,6 +104,13 @@ COMPACT_RATES_HZ = {
     "input_dyno": 1000, "input_dyno_command": 100, "engine": 200, "output_dyno": 200, "transmission": 200,
     "wheels": 200, "vehicle": 100, "road": 10, "driver": 100,
 }
+
+# A topic above BLOCKS_ABOVE_HZ is stored whole in blocks on /til/<topic>_blocks, beside a PLOT_HZ one-message-
+# a-sample channel /til/<topic> (measured in benchmarks/README.md, "Archive layout (issue 15)": a sample message
+# costs its record header and a 16-byte message index, so 4 kHz per sample would not fit a FTP-75 in 250 MB)
+BLOCKS_ABOVE_HZ = 1000
+PLOT_HZ = 500
+BLOCKS_SUFFIX = "_blocks"
 
 TOPICS = tuple(dict.fromkeys(s.topic for s in SIGNALS if s.topic != "clock"))
 TOPIC_SIGNALS = {t: tuple(s for s in SIGNALS if s.topic == t) for t in TOPICS}
@@ -125,70 +145,8 @@ _EVENT_SCHEMA = {
 _TRUNCATED = (McapError, struct.error)
 
 
-class NotAnArchiveError(ValueError):
-    """The file is not an MCAP file, or an MCAP file without the til.run metadata record."""
-
-
 def topic_path(topic: str) -> str:
     return f"/til/{topic}"
-
-
-def schema_name(topic: str) -> str:
-    return "til_msgs/msg/" + "".join(p.capitalize() for p in topic.split("_"))
-
-
-def ros2msg_schema(topic: str) -> str:
-    lines = [f"# TiL trace topic '{topic}' (rt_worker/signals.py): one message per worker block (25 ms), the",
-             "# block's samples at this topic's rate in columns. Sample i is at tick first_tick + i * decimation;",
-             "# sim time = tick * 250 us; log_time = start_time_ns + first_tick * 250 us.",
-             "int64 first_tick  # 250 us tick of sample 0",
-             "int32 decimation  # ticks between samples (4000 / rate_hz)"]
-    lines += [f"float64[] {s.name}  # [{s.unit}] {s.description}" for s in TOPIC_SIGNALS[topic]]
-    return "\n".join(lines) + "\n"
-
-
-def _layout(n_fields: int, n: int) -> tuple[list[tuple[int, int]], int]:
-    """CDR offsets (after the 4-byte header) of each float64[] field's length word and data for n samples:
-    int64 at 0, int32 at 8, then per field a uint32 length (4-aligned) and the data (8-aligned)."""
-    off, fields = 12, []
-    for _ in range(n_fields):
-        data = (off + 4 + 7) // 8 * 8
-        fields.append((off, data))
-        off = data + 8 * n
-    return fields, off
-
-
-def encode_batch(first_tick: int, decimation: int, values: np.ndarray) -> bytes:
-    """One trace message: values (n samples, n fields) float64, column by column."""
-    n, k = values.shape
-    fields, size = _layout(k, n)
-    buf = np.zeros(4 + size, np.uint8)
-    buf[:4] = np.frombuffer(CDR_HEADER, np.uint8)
-    buf[4:12] = np.frombuffer(np.int64(first_tick).tobytes(), np.uint8)
-    buf[12:16] = np.frombuffer(np.int32(decimation).tobytes(), np.uint8)
-    cols = np.ascontiguousarray(values.T, dtype="<f8").view(np.uint8).reshape(k, 8 * n)
-    length = np.frombuffer(np.uint32(n).tobytes(), np.uint8)
-    for j, (lo, data) in enumerate(fields):
-        buf[4 + lo:8 + lo] = length
-        buf[4 + data:4 + data + 8 * n] = cols[j]
-    return buf.tobytes()
-
-
-def decode_batch(payload: bytes, n_fields: int) -> tuple[np.ndarray, np.ndarray]:
-    """(ticks (n,), values (n, n_fields)) of one trace message."""
-    if len(payload) < 16 or payload[:2] != CDR_HEADER[:2]:
-        raise NotAnArchiveError("trace message: not a little-endian CDR payload")
-    first, dec = struct.unpack_from("<qi", payload, 4)
-    (n,) = struct.unpack_from("<I", payload, 16) if n_fields else (0,)
-    fields, size = _layout(n_fields, n)
-    if len(payload) != 4 + size:
-        raise NotAnArchiveError(f"trace message: {len(payload)} bytes, {4 + size} expected for {n} samples")
-    vals = np.empty((n, n_fields))
-    for j, (lo, data) in enumerate(fields):
-        if struct.unpack_from("<I", payload, 4 + lo)[0] != n:
-            raise NotAnArchiveError("trace message: fields of different lengths")
-        vals[:, j] = np.frombuffer(payload, "<f8", n, 4 + data)
-    return first + dec * np.arange(n, dtype=np.int64), vals
 
 
 def _resolve_rates(rates_hz: dict | None) -> dict[str, int]:
@@ -234,12 +192,14 @@ class ArchiveWriter:
     """Writes one run to an MCAP file at `path` (see the module docstring for the layout). One thread."""
 
     def __init__(self, path, metadata: dict[str, str], rates_hz: dict[str, float] | None = None,
-                 start_time_ns: int = 0, *, first_seq: int | None = None, chunk_size: int = 1 << 20):
+                 start_time_ns: int = 0, *, first_seq: int | None = None, chunk_size: int = 1 << 20,
+                 blocks_above_hz: int = BLOCKS_ABOVE_HZ, plot_hz: int = PLOT_HZ):
         self.rates_hz = _resolve_rates(rates_hz)
-        self._decim = {t: TICK_HZ // r for t, r in self.rates_hz.items()}
         self.start_time_ns = int(start_time_ns)
         if self.start_time_ns < 0:
             raise ValueError(f"start_time_ns must be >= 0, got {start_time_ns}")
+        if TICK_HZ % plot_hz:
+            raise ValueError(f"plot_hz {plot_hz!r} does not divide the {TICK_HZ} Hz tick rate")
         self.path = Path(path)
         self._expected_seq = None if first_seq is None else int(first_seq)
         self._file = open(self.path, "wb")
@@ -247,26 +207,39 @@ class ArchiveWriter:
         self._warned_time = False
         w = self._w = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         w.start(profile="", library=f"{FORMAT} {LIBRARY_IDENTIFIER}")
+        # what each topic goes out as: (kind, channel key, topic, rate): one message per sample at the topic's
+        # rate, or above blocks_above_hz its blocks at that rate and a plot_hz sample channel beside them
+        plan = []
+        for t in TOPICS:
+            r = self.rates_hz[t]
+            if r > blocks_above_hz:
+                plan += [(BATCH, t + BLOCKS_SUFFIX, t, r), (SAMPLE, t, t, min(r, plot_hz))]
+            else:
+                plan.append((SAMPLE, t, t, r))
         run = {str(k): str(v) for k, v in (metadata or {}).items()}
         # the writer's own keys win: the reader depends on them
         run.update(archive_format=FORMAT, start_time_ns=str(self.start_time_ns), tick_s=repr(TICK_S),
-                   rates_hz=json.dumps(self.rates_hz))
+                   rates_hz=json.dumps(self.rates_hz),
+                   channel_rates_hz=json.dumps({key: r for _, key, _, r in plan}))
         w.add_metadata("til.run", run)
-        self._chan = {}
-        for t in TOPICS:
-            sid = w.register_schema(schema_name(t), "ros2msg", ros2msg_schema(t).encode())
-            self._chan[t] = w.register_channel(topic_path(t), "cdr", sid, {
-                "rate_hz": str(self.rates_hz[t]), "decimation": str(self._decim[t]), "tick_s": repr(TICK_S)})
+        self._streams = []  # (kind, channel id, channel key, decimation, columns)
+        for kind, key, t, r in plan:
+            sid = w.register_schema(schema_name(t, kind), "ros2msg",
+                                    ros2msg_schema(t, kind, TOPIC_SIGNALS[t]).encode())
+            meta = {"rate_hz": str(r), "decimation": str(TICK_HZ // r), "tick_s": repr(TICK_S), "layout": kind,
+                    "topic": t}
+            self._streams.append((kind, w.register_channel(topic_path(key), "cdr", sid, meta), key,
+                                  TICK_HZ // r, _COLUMNS[t]))
         sid = w.register_schema("til_msgs/msg/CanFrame", "ros2msg", _CAN_SCHEMA.encode())
         self._can_chan = w.register_channel(CAN_TOPIC, "cdr", sid)
         sid = w.register_schema("til.Event", "jsonschema", json.dumps(_EVENT_SCHEMA).encode())
         self._ev_chan = w.register_channel(EVENTS_TOPIC, "json", sid)
-        self._seq = {c: 0 for c in [*self._chan.values(), self._can_chan, self._ev_chan]}
+        self._seq = {c: 0 for c in [*(s[1] for s in self._streams), self._can_chan, self._ev_chan]}
         self._last_event_ns = self.start_time_ns
         self._counts = {"blocks": 0, "rows": 0, "gaps": 0, "missing_blocks": 0, "skipped_blocks": 0,
                         "events": 0, "can_frames": 0}
-        self._samples = dict.fromkeys(TOPICS, 0)
-        self._msgs = dict.fromkeys(TOPICS, 0)
+        self._samples = {s[2]: 0 for s in self._streams}
+        self._msgs = {s[2]: 0 for s in self._streams}
 
     # -- trace blocks ----------------------------------------------------------------------------------
     def write_block(self, seq: int, rows) -> None:
@@ -315,25 +288,39 @@ class ArchiveWriter:
             bad = int(np.flatnonzero(ticks * TICK_S != time_s)[0])
             self.write_event({"type": "archive_warning", "sim_time_s": float(time_s[bad]),
                               "message": "time_s is not tick * 250e-6; the archive stores the rounded tick"})
-        add, seqs = self._w.add_message, self._seq
-        # blocks arrive in time order; within one, topics in schema order at the block's first sample
-        # (ticks within a block are consecutive, so a topic's kept samples are evenly spaced)
-        msgs = []
-        for t in TOPICS:
-            keep = ticks % self._decim[t] == 0
-            n = int(np.count_nonzero(keep))
+        # every message of the block encoded into one byte string, then written in time order (a batch message
+        # at its first sample; ties in stream order): per message only the slice and add_message
+        raws, lts, chans, seqs, sizes = [], [], [], [], []
+        for kind, c, key, decim, cols in self._streams:
+            keep = np.flatnonzero(ticks % decim == 0)
+            n = len(keep)
             if not n:
                 continue
-            first = int(ticks[keep][0])
-            msgs.append((first, t, encode_batch(first, self._decim[t], block[keep][:, _COLUMNS[t]])))
-            self._samples[t] += n
-            self._msgs[t] += 1
-        msgs.sort(key=lambda m: m[0])
-        for first, t, payload in msgs:
-            c = self._chan[t]
-            lt = self.start_time_ns + first * TICK_NS
-            add(c, lt, payload, lt, seqs[c])
-            seqs[c] = (seqs[c] + 1) & 0xFFFFFFFF
+            if kind == SAMPLE:
+                raws.append(encode_samples(ticks[keep], block[keep][:, cols], TICK_S).tobytes())
+                lts.append(ticks[keep])
+                sizes.append(np.full(n, 20 + 8 * len(cols)))
+            else:
+                raws.append(encode_batch(int(ticks[keep[0]]), decim, block[keep][:, cols]))
+                lts.append(ticks[keep[:1]])
+                sizes.append(np.array([len(raws[-1])]))
+            m = len(sizes[-1])
+            chans.append(np.full(m, c))
+            seqs.append((self._seq[c] + np.arange(m)) & 0xFFFFFFFF)
+            self._seq[c] = (self._seq[c] + m) & 0xFFFFFFFF
+            self._samples[key] += n
+            self._msgs[key] += m
+        if not raws:
+            return
+        raw, size = b"".join(raws), np.concatenate(sizes)
+        ends = np.cumsum(size)
+        lt = self.start_time_ns + np.concatenate(lts) * TICK_NS
+        order = np.argsort(lt, kind="stable")
+        add = self._w.add_message
+        for c, t, a, b, s in zip(np.concatenate(chans)[order].tolist(), lt[order].tolist(),
+                                 (ends - size)[order].tolist(), ends[order].tolist(),
+                                 np.concatenate(seqs)[order].tolist(), strict=True):
+            add(c, t, raw[a:b], t, s)
 
     # -- CAN and events --------------------------------------------------------------------------------
     def write_can(self, frames) -> None:
@@ -448,7 +435,7 @@ def read_metadata(path) -> dict[str, dict[str, str]]:
         else:
             recs = [r for r in _stream_records(f) if isinstance(r, Metadata)]
     out = {r.name: dict(r.metadata) for r in recs}
-    if out.get("til.run", {}).get("archive_format") != FORMAT:
+    if out.get("til.run", {}).get("archive_format") not in READABLE_FORMATS:
         raise NotAnArchiveError(f"{path}: MCAP file without a {FORMAT} til.run metadata record")
     return out
 
@@ -481,84 +468,128 @@ def _messages(path, topics=None) -> Iterator:
             return
 
 
-def _float_fields(schema) -> list[str]:
-    """Field names of a til trace schema, from the file itself (an older archive keeps its own layout)."""
-    names, head = [], []
-    for line in schema.data.decode().splitlines():
-        parts = line.split("#", 1)[0].split()
-        if not parts:
-            continue
-        if parts[0] == "float64[]" and len(parts) == 2:
-            names.append(parts[1])
-        elif len(parts) == 2 and parts[0] in ("int64", "int32") and not names:
-            head.append(parts[1])
-        else:
-            raise NotAnArchiveError(f"schema {schema.name}: unexpected line {line!r}")
-    if head != ["first_tick", "decimation"]:
-        raise NotAnArchiveError(f"schema {schema.name}: not a {FORMAT} trace schema")
-    return names
-
-
 def _topic_key(t: str) -> str:
     return t[len("/til/"):] if t.startswith("/til/") else t
 
 
+def _channels(path) -> list[tuple[Channel, Schema | None]]:
+    """(channel, schema) of every channel the file declares, either file state."""
+    f, reader = _open(path)
+    with f:
+        if reader is not None:
+            s = reader.get_summary()
+            return [(c, s.schemas.get(c.schema_id)) for c in s.channels.values()]
+        f.seek(0)  # unclosed file: schemas and channels lead its first chunk
+        schemas, pairs = {}, []
+        try:
+            for r in StreamReader(f).records:
+                if isinstance(r, Schema):
+                    schemas[r.id] = r
+                elif isinstance(r, Channel):
+                    pairs.append((r, schemas.get(r.schema_id)))
+                elif isinstance(r, Message):
+                    break
+        except _TRUNCATED:
+            pass
+        return pairs
+
+
+def _sources(path) -> dict[str, tuple[str, str, int, list[str]]]:
+    """{topic: (channel topic, kind, rate_hz, channel names)}: where each trace topic is whole, at its til.run rate
+    (a topic with blocks: the blocks, not the plot channel beside them; an til-archive/1 file: blocks only)."""
+    rates = json.loads(read_metadata(path)["til.run"]["rates_hz"])
+    out = {}
+    for c, schema in _channels(path):
+        if c.message_encoding != "cdr" or c.topic == CAN_TOPIC or schema is None:
+            continue
+        kind, names = parse_schema(schema.name, schema.data)
+        t = c.metadata.get("topic", _topic_key(c.topic))
+        if t in rates and (t not in out or kind == BATCH):
+            out[t] = (c.topic, kind, int(rates[t]), names)
+    return out
+
+
+def topic_layout(path) -> dict[str, tuple[int, list[str]]]:
+    """{topic: (rate_hz, channel names)} of the trace topics as this file declares them."""
+    return {t: (rate, names) for t, (_, _, rate, names) in _sources(path).items()}
+
+
 def iter_topics(path, topics=None, window_s: float = 10.0) -> Iterator[dict[str, np.ndarray]]:
     """Trace topics in windows of `window_s` sim seconds: per window {topic: structured array} (time_s +
-    the topic's channels). Bounded memory: the exports stream with it; read_topics concatenates it."""
+    the topic's channels), every sample of a window before every sample of the next. Bounded memory: the
+    exports stream with it; read_topics concatenates it."""
     start_ns = int(read_metadata(path)["til.run"]["start_time_ns"])
+    sources = _sources(path)
     if isinstance(topics, str):
         topics = [topics]
-    wanted = None if topics is None else [topic_path(_topic_key(t)) for t in topics]
-    if wanted is not None:
-        known = set(TOPIC_SIGNALS) | set(topic_layout(path))  # this schema's topics and the file's own
-        unknown = [t for t in wanted if _topic_key(t) not in known]
+    if topics is not None:
+        unknown = [t for t in topics if _topic_key(t) not in set(TOPIC_SIGNALS) | set(sources)]
         if unknown:
             raise ValueError(f"unknown topics {unknown} (topics: {', '.join(TOPICS)})")
-    win_ns = max(TICK_NS, int(window_s * 1e9))
-    pending: dict[str, tuple[list, list, object]] = {}
+    keys = list(sources) if topics is None else [k for k in map(_topic_key, topics) if k in sources]
+    by_channel = {sources[t][0]: t for t in keys}
+    win = max(1, int(window_s / TICK_S))
+    pending = {t: ([], []) for t in keys}  # log times and payloads since the last window
+    carry = {}  # decoded samples at or after the last window's end (a batch message runs past its log time)
     hi = None
 
-    def emit():
+    def cut(end):
         out = {}
-        for topic, (lts, payloads, schema) in pending.items():
+        for t, (lts, payloads) in pending.items():
+            parts = [carry.pop(t)] if t in carry else []
             if lts:
-                out[topic] = _decode(topic, schema, lts, payloads, start_ns)
+                parts.append(_decode(t, sources[t], lts, payloads, start_ns))
                 lts.clear()
                 payloads.clear()
+            if not parts:
+                continue
+            ticks, a = (np.concatenate(x) for x in zip(*parts, strict=True)) if len(parts) > 1 else parts[0]
+            k = len(ticks) if end is None else int(np.searchsorted(ticks, end))
+            if k < len(ticks):
+                carry[t] = (ticks[k:], a[k:])
+            if k:
+                out[t] = a[:k]
         return out
 
-    for schema, channel, msg in _messages(path, wanted):
-        if not channel.topic.startswith("/til/") or channel.message_encoding != "cdr" or channel.topic == CAN_TOPIC:
+    for _, channel, msg in _messages(path, list(by_channel)):
+        t = by_channel.get(channel.topic)
+        if t is None:
             continue
+        tick = (msg.log_time - start_ns) // TICK_NS
         if hi is None:
-            hi = msg.log_time + win_ns
-        elif msg.log_time >= hi:
-            out = emit()
+            hi = tick + win
+        elif tick >= hi:  # file order is time order: every later sample is at or after tick
+            out = cut(hi)
             if out:
                 yield out
-            hi = msg.log_time + win_ns
-        entry = pending.setdefault(_topic_key(channel.topic), ([], [], schema))
-        entry[0].append(msg.log_time)
-        entry[1].append(msg.data)
-    out = emit()
+            hi = tick + win
+        pending[t][0].append(msg.log_time)
+        pending[t][1].append(msg.data)
+    out = cut(None)
     if out:
         yield out
 
 
-def _decode(topic, schema, log_times, payloads, start_ns) -> np.ndarray:
-    names = _float_fields(schema)
-    parts = [decode_batch(p, len(names)) for p in payloads]
-    ticks = np.concatenate([t for t, _ in parts]) if parts else np.zeros(0, np.int64)
-    vals = np.concatenate([v for _, v in parts]) if parts else np.zeros((0, len(names)))
-    firsts = (np.array(log_times, dtype=np.int64) - start_ns)
-    if np.any(firsts % TICK_NS) or not np.array_equal(firsts // TICK_NS, [t[0] for t, _ in parts if len(t)]):
-        raise NotAnArchiveError(f"/til/{topic}: a log_time is not its message's first tick")
+def _decode(topic, source, log_times, payloads, start_ns) -> tuple[np.ndarray, np.ndarray]:
+    """(ticks, structured array time_s + channels) of one topic's messages."""
+    _, kind, _, names = source
+    firsts = np.array(log_times, dtype=np.int64) - start_ns
+    if kind == SAMPLE:
+        ticks, time_s, vals = decode_samples(payloads, len(names))
+        ok = np.array_equal(firsts, ticks * TICK_NS)
+    else:
+        parts = [decode_batch(p, len(names)) for p in payloads]
+        ticks = np.concatenate([t for t, _ in parts])
+        vals = np.concatenate([v for _, v in parts])
+        time_s = ticks * TICK_S  # exactly how the worker computes time_s from its integer tick
+        ok = not np.any(firsts % TICK_NS) and np.array_equal(firsts // TICK_NS, [t[0] for t, _ in parts if len(t)])
+    if not ok:
+        raise NotAnArchiveError(f"/til/{topic}: a log_time is not its message's tick")
     out = np.empty(len(ticks), np.dtype([("time_s", np.float64), *[(n, np.float64) for n in names]]))
-    out["time_s"] = ticks * TICK_S  # exactly how the worker computes time_s from its integer tick
+    out["time_s"] = time_s
     for j, n in enumerate(names):
         out[n] = vals[:, j]
-    return out
+    return ticks, out
 
 
 def read_topics(path, topics=None) -> dict[str, np.ndarray]:
@@ -583,36 +614,6 @@ def read_events(path, with_times: bool = False) -> list:
     if with_times:
         return [((m.log_time - start_ns) * 1e-9, json.loads(m.data)) for m in msgs]
     return [json.loads(m.data) for m in msgs]
-
-
-def topic_layout(path) -> dict[str, tuple[int, list[str]]]:
-    """{topic: (rate_hz, channel names)} of the trace topics as this file declares them."""
-    run = read_metadata(path)["til.run"]
-    rates = json.loads(run["rates_hz"])
-    f, reader = _open(path)
-    with f:
-        if reader is not None:
-            s = reader.get_summary()
-            pairs = [(c, s.schemas.get(c.schema_id)) for c in s.channels.values()]
-        else:  # unclosed file: schemas and channels lead its first chunk
-            f.seek(0)
-            schemas, pairs = {}, []
-            try:
-                for r in StreamReader(f).records:
-                    if isinstance(r, Schema):
-                        schemas[r.id] = r
-                    elif isinstance(r, Channel):
-                        pairs.append((r, schemas.get(r.schema_id)))
-                    elif isinstance(r, Message):
-                        break
-            except _TRUNCATED:
-                pass
-    out = {}
-    for c, schema in pairs:
-        t = _topic_key(c.topic)
-        if c.message_encoding == "cdr" and c.topic != CAN_TOPIC and schema is not None and t in rates:
-            out[t] = (int(rates[t]), _float_fields(schema))
-    return out
 
 
 def read_can(path) -> np.ndarray:

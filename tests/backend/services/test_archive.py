@@ -83,9 +83,11 @@ def test_round_trip_is_exact_at_each_topic_rate(tmp_path):
     # ticks 1..4000: multiples of 2 (2000 Hz), 4 (1 kHz), 40 (100 Hz), 400 (10 Hz)
     assert counts == {"input_dyno": 2000, "input_dyno_command": 1000, "engine": 1000, "output_dyno": 1000,
                       "transmission": 1000, "wheels": 1000, "vehicle": 100, "road": 10, "driver": 100}
-    assert stats["samples"] == counts and stats["blocks"] == 40 and stats["gaps"] == 0
-    # one message per block per topic, except where a block holds no sample of a slow topic
-    assert stats["messages"] == {t: 40 if r >= 40 else 4000 // (4000 // r) for t, r in rates.items()}
+    # above 1 kHz a topic is whole in blocks, beside a 500 Hz sample channel for plots
+    assert stats["samples"] == {**counts, "input_dyno_blocks": 2000, "input_dyno": 500}
+    assert stats["blocks"] == 40 and stats["gaps"] == 0
+    # one message per sample; the blocks one per block
+    assert stats["messages"] == {**counts, "input_dyno_blocks": 40, "input_dyno": 500}
     for topic, a in got.items():
         assert a.dtype.names == ("time_s", *(s.name for s in archive.TOPIC_SIGNALS[topic]))
         assert bits_equal(as_matrix(a), expected(rows, topic, rates[topic])), topic
@@ -117,19 +119,27 @@ def test_log_times_channels_and_schemas_for_other_readers(tmp_path):
             assert channel.message_encoding == "cdr" and schema.encoding == "ros2msg"
             assert msg.data[:4] == b"\x00\x01\x00\x00"
             if channel.topic == "/til/road" and msg.sequence == 0:
-                # ticks 1..100 at 100 Hz: samples at ticks 40 and 80. CDR by hand: int64 first_tick, int32
-                # decimation, then per field a uint32 length and its float64s, 8-aligned after the header
+                # ticks 1..2000 at 100 Hz: the first sample at tick 40. CDR by hand: int64 tick, float64 time_s,
+                # then one float64 per channel, all 8-aligned after the 4-byte header: no padding
+                tick, time_s, grade, mu_left = struct.unpack_from("<q3d", msg.data, 4)
+                assert (tick, time_s) == (40, rows[39, CH.time_s])
+                assert (grade, mu_left) == tuple(rows[39, [CH.grade_pct, CH.mu_left]])
+                assert len(msg.data) == 4 + 8 * (2 + len(archive.TOPIC_SIGNALS["road"]))
+            if channel.topic == "/til/input_dyno_blocks" and msg.sequence == 0:
+                # the 4 kHz blocks: int64 first_tick, int32 decimation, then per field a uint32 length and its
+                # float64s, 8-aligned after the header
                 first, dec, n, a, b = struct.unpack_from("<qiI2d", msg.data, 4)
-                assert (first, dec, n) == (40, 40, 2)
-                assert (a, b) == (rows[39, CH.grade_pct], rows[79, CH.grade_pct])
-                assert struct.unpack_from("<I4x2d", msg.data, 4 + 32) == (2, *rows[[39, 79], CH.mu_left])
-                assert len(msg.data) == 4 + 80
+                assert (first, dec, n) == (1, 1, 100)
+                assert (a, b) == tuple(rows[:2, CH.input_torque_airgap_nm])
+                assert len(msg.data) == 4 + 12 + (4 + 800) + 2 * (8 + 800)  # 4 bytes of padding before fields 2, 3
     assert counts == {archive.topic_path(t): n for t, n in stats["messages"].items()}
     eng = np.array(lts["/til/engine"])
-    assert np.array_equal(eng[:, 0], start + np.arange(4, 2001, 100) * 250_000)  # a block's first sample
+    assert np.array_equal(eng[:, 0], start + np.arange(4, 2001, 4) * 250_000)  # each sample's tick
     assert np.array_equal(eng[:, 0], eng[:, 1]) and np.array_equal(eng[:, 2], np.arange(len(eng)))
     schemas = {s.name: s for s in summary.schemas.values()}
     text = schemas["til_msgs/msg/InputDyno"].data.decode()
+    assert "float64 input_torque_airgap_nm  # [N m] air-gap torque incl. the pulse" in text
+    text = schemas["til_msgs/msg/InputDynoBlock"].data.decode()
     assert "float64[] input_torque_airgap_nm  # [N m] air-gap torque incl. the pulse" in text
     assert {c.topic: c.metadata.get("rate_hz") for c in summary.channels.values()}["/til/vehicle"] == "100"
     # ROS 2 field names (what Foxglove's ros2msg parser accepts): lowercase, letter first, no "__", no "_" last
@@ -262,7 +272,8 @@ def test_rerun_mcap_check_passes(tmp_path):
     assert out.returncode == 0, out.stderr
     # rerun exits 0 even for problems: read its table, one status line per checked topic
     table = [ln.split() for ln in out.stdout.splitlines() if ln.split()[:1] in (["ok"], ["PROBLEM"])]
-    assert "PROBLEM" not in out.stdout and len(table) == len(archive.TOPICS) + 2, out.stdout
+    # every trace topic, the input_dyno blocks beside its plot channel, CAN and events
+    assert "PROBLEM" not in out.stdout and len(table) == len(archive.TOPICS) + 3, out.stdout
     assert all(r[0] == "ok" and r[-1] == "—" for r in table), out.stdout
 
 
@@ -279,7 +290,7 @@ def test_unclosed_file_is_readable_up_to_its_last_chunk(tmp_path):
         md = archive.read_metadata(path)
         assert md["til.run"]["scenario"] == "crash" and "til.summary" not in md
         n = len(got["input_dyno"])
-        assert 0 < n < 8000  # the open chunk is lost, the rest is there
+        assert 0 < n <= 8000 and 0 < len(got["engine"]) < 2000  # the open chunk is lost, the rest is there
         assert bits_equal(as_matrix(got["input_dyno"]), expected(rows, "input_dyno", 4000)[:n])
         assert bits_equal(as_matrix(got["engine"]), expected(rows, "engine", 1000)[:len(got["engine"])])
         assert archive.topic_layout(path)["engine"][0] == 1000
