@@ -141,6 +141,7 @@ class CanNode:
             tuple(m for m, p, ph in zip(tx_msgs, periods, phases, strict=True) if (k - ph) % p == 0)
             for k in range(self._cycle)
         ]
+        self._due_any = np.array([bool(d) for d in self._due])
         # rx frames by (id, extended): (message, ((signal, index into rx), ...)); signals not in rx are skipped
         self._rx = {}
         for fid in message_frame_ids(db, rx_names):
@@ -197,6 +198,11 @@ class CanNode:
             self._record(TX, tick, fid, payload)
         self._sent += sent
         return sent
+
+    def due_ticks(self, tick0: int, n: int) -> np.ndarray:
+        """The ticks among tick0 .. tick0 + n - 1 on which this node has frames due (send_due's schedule)."""
+        ticks = np.arange(tick0, tick0 + n, dtype=np.int64)
+        return ticks[self._due_any[ticks % self._cycle]]
 
     def receive_into(self, rx_values) -> int:
         """Drain every waiting frame (non-blocking), decode this node's rx signals into rx_values (others

@@ -21,8 +21,10 @@ Clocks:
   every tick).
 - `batch`: as fast as possible. With the in-process plant (an adapter with in_process_plant), a block of
   ticks at a time in `sim.run_ticks`, the very step `til sim` runs (the CAN link is its cantools-exact model,
-  which the python-can nodes are tested bit-identical to, so no frames go on a bus); commands and the watchdog
-  are seen between blocks (25 ms of simulated time). With any other bench `batch` is `stepped` (the bench
+  which the python-can nodes are tested bit-identical to), cut at the ticks with CAN frames due: their link
+  signals are replayed through the python-can nodes after the block (service.CanReplay, as the compiled loop's
+  service thread does), so the published CAN trace has the frames the link model carried; commands and the
+  watchdog are seen between blocks (25 ms of simulated time). With any other bench `batch` is `stepped` (the bench
   answers tick by tick).
 
 The bench is an adapter chosen by name (worker/bench_adapters.py); the loop only calls its interface.
@@ -377,22 +379,41 @@ class WorkerRun:
         return int((TEARDOWN_LIMIT_S + safety.ramp_time_s(s.safety, s.safety_state, s.buf.meas)) / sim.DT)
 
     def _loop_blocks(self, poll, heartbeat) -> None:
-        """The batch clock with the in-process bench: sim.run_ticks a block at a time (see the docstring)."""
+        """The batch clock with the in-process bench: sim.run_ticks a block at a time (see the docstring), cut at
+        the ticks with CAN frames due, whose link signals go through the python-can nodes afterwards (the frames
+        the link model carried, published with the block)."""
         s = self.s
-        ring, pub = self.ring, self.publisher
+        ring, pub, b = self.ring, self.publisher, s.buf
         n_end, decim, ss = s.n_ticks, s.decim, s.safety_state.s
         limit_ticks = n_end + int(TEARDOWN_LIMIT_S / sim.DT)
         watchdog_ns = None if self.watchdog_s is None or heartbeat is None else int(self.watchdog_s * 1e9)
-        tick = 0
+        can = service.CanReplay(self)
+        nodes = [self.ecu] if can.tcu is None else [self.ecu, can.tcu]
+        vals = np.zeros((BLOCK_TICKS, len(b.ecu_tx) + len(b.tcu_tx)))
+        can_seen = tick = 0
         while True:
             self._before_step(tick, n_end, poll, heartbeat, watchdog_ns)
             n = BLOCK_TICKS if tick >= n_end else min(BLOCK_TICKS, n_end - tick)  # a block ends at the end tick
-            ran, _ = s.ticks(tick, n, 1, ring, 0)
+            due = np.union1d(*(node.due_ticks(tick, n) for node in nodes)).tolist() if pub is not None else []
+            ran = 0
+            for end in [*(d + 1 for d in due), tick + n]:   # each piece ends just after a due tick
+                if end > tick + ran:
+                    ran += s.ticks(tick + ran, end - tick - ran, 1, ring, ran)[0]
+                if ran < end - tick:   # at rest: the run stops here
+                    break
+                if end - 1 in due:
+                    vals[end - 1 - tick, : len(b.ecu_tx)] = b.ecu_tx
+                    vals[end - 1 - tick, len(b.ecu_tx):] = b.tcu_tx
             keep = np.flatnonzero((np.arange(tick, tick + ran) % decim) == 0)[: s.trace.shape[0] - s.rows]
             s.trace[s.rows: s.rows + len(keep)] = ring[keep]
             s.rows += len(keep)
             if pub is not None:
+                for d in due:
+                    if d < tick + ran:
+                        can.replay(d, vals[d - tick])
                 pub.publish_block(ring[:ran], BATCH_SEND_WAIT_S)
+                frames, can_seen = self.ecu.frames_since(can_seen)
+                pub.publish_can(frames)
             tick += ran
             s.tick = tick
             if ss[safety.S_NEW_TRIPS] != 0.0:

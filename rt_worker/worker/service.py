@@ -145,8 +145,7 @@ class _Service:
         self.rx = rx
         self.published = self.can_done = self.can_seen = 0
         self.next_timing = 0
-        self.tcu_rx = np.zeros(wr.s.buf.tcu_rx.shape[0])
-        self.ecu_rx = wr.s.buf.ecu_rx.copy()   # what the ECU node has decoded so far (its start values first)
+        self.can = CanReplay(wr)
 
     def serve(self, ring_tick: int, final: bool) -> None:
         from rt_worker.worker import runner
@@ -184,13 +183,25 @@ class _Service:
             pub.publish_event({"type": "timing", "sim_time_s": ring_tick * sim.DT, **wr.lateness.summary()})
 
     def _replay_can(self, tick: int) -> None:
-        """The frames the loop's link model carried on `tick`, through the python-can nodes (ECU -> TCU, then
-        TCU -> ECU, as the tick's order): the bus and the ECU node's frame trace see them."""
-        wr, vals = self.wr, self.can_ring[tick % len(self.can_ring)]
-        tcu = getattr(wr.bench, "tcu", None)   # the in-process adapter's TCU node (the loop ran its TCU)
-        wr.ecu.send_due(tick, vals[: self.n_ecu])
-        if tcu is not None:
-            tcu.receive_into(self.tcu_rx)
-            tcu.send_due(tick, vals[self.n_ecu:])
-        if wr.ecu.receive_into(self.ecu_rx) and not wr.bench.in_process_plant:
-            handover.publish(*self.rx, self.ecu_rx)   # the remote TCU's frames are the loop's input
+        if self.can.replay(tick, self.can_ring[tick % len(self.can_ring)]) and not self.wr.bench.in_process_plant:
+            handover.publish(*self.rx, self.can.ecu_rx)   # the remote TCU's frames are the loop's input
+
+
+class CanReplay:
+    """The frames the loop's CAN link model carried on a tick, through the python-can nodes (ECU -> TCU, then
+    TCU -> ECU, as the tick's order): the bus and the ECU node's frame trace (what is published) see them. For
+    the compiled real-time loop (its CAN ring) and the batch clock (the link signals at each due tick)."""
+
+    def __init__(self, wr):
+        self.wr, self.n_ecu = wr, wr.s.buf.ecu_tx.shape[0]
+        self.tcu = getattr(wr.bench, "tcu", None)   # the in-process adapter's TCU node (the loop ran its TCU)
+        self.tcu_rx = np.zeros(wr.s.buf.tcu_rx.shape[0])
+        self.ecu_rx = wr.s.buf.ecu_rx.copy()   # what the ECU node has decoded so far (its start values first)
+
+    def replay(self, tick: int, vals) -> int:
+        """vals: the tick's ECU tx then TCU tx signals. Returns the frames the ECU node decoded."""
+        self.wr.ecu.send_due(tick, vals[: self.n_ecu])
+        if self.tcu is not None:
+            self.tcu.receive_into(self.tcu_rx)
+            self.tcu.send_due(tick, vals[self.n_ecu:])
+        return self.wr.ecu.receive_into(self.ecu_rx)

@@ -3,14 +3,20 @@
 from __future__ import annotations
 
 import json
+import struct
 import subprocess
 import sys
+from pathlib import Path
 
+import cantools
 import numpy as np
+from mcap.reader import make_reader
 
 from backend.services import archive
 from backend.services.record import record
 from rt_worker import scenario, sim
+from rt_worker.model import can_link
+from rt_worker.worker import can_bus
 
 
 def test_sim_out_archives_the_same_run_as_til_sim(tmp_path):
@@ -42,3 +48,99 @@ def test_sim_out_needs_an_mcap_name(tmp_path):
                        capture_output=True, text=True)
     assert p.returncode == 2 and "MCAP" in p.stderr
     assert not (tmp_path / "x.txt").exists()
+
+
+_CDR = {"float64": ("<d", 8), "int64": ("<q", 8), "int32": ("<i", 4), "uint32": ("<I", 4), "uint8": ("<B", 1)}
+
+
+def cdr_decode(schema_text: str, data: bytes) -> dict:
+    """A reader's decode of one ros2msg/CDR message from its schema text alone (what a ROS 2 tool does: fields in
+    order, each primitive aligned to its size after the 4-byte encapsulation header; `T[]` a uint32 count first,
+    `T[n]` n of them), independent of the archive's own encoder. (mcap_ros2's DecoderFactory is not installed.)"""
+    assert data[:2] == b"\x00\x01"  # CDR little endian
+    out, off = {}, 0
+    body = data[4:]
+    for line in schema_text.splitlines():
+        parts = line.split("#", 1)[0].split()
+        if not parts:
+            continue
+        typ, name = parts
+        base, _, count = typ.partition("[")
+        fmt, size = _CDR[base]
+        if count == "]":
+            off = -(-off // 4) * 4
+            (n,) = struct.unpack_from("<I", body, off)
+            off += 4
+        else:
+            n = int(count[:-1]) if count else None
+        off = -(-off // size) * size
+        if n is None:
+            (out[name],) = struct.unpack_from(fmt, body, off)
+            off += size
+        else:
+            out[name] = list(struct.unpack_from(f"<{n}{fmt[1]}", body, off))
+            off += n * size
+    assert off == len(body), "message longer than its schema"
+    return out
+
+
+def test_a_20_s_batch_archive_reads_per_sample_in_standard_tools_with_can_frames(tmp_path):
+    """What Foxglove's Plot needs: every trace channel one message per sample at its documented rate, log times
+    strictly rising, values equal to til sim's trace; the 4 kHz blocks beside; CAN frames of both nodes at the DBC
+    periods, though the batch clock's link is the compiled model."""
+    sc = scenario.load("shift-quality")
+    path = tmp_path / "sq.mcap"
+    summary, _ = record(sc, path, duration_s=20.0)
+    ref = sim.simulate(sc, duration_s=20.0, record_rate_hz=4000)  # every tick
+    ref_ticks = np.rint(ref.trace["time_s"] / 250e-6).astype(np.int64)
+    ticks = summary["timing"]["ticks"]  # the run, its closing stop included
+    start_ns = int(archive.read_metadata(path)["til.run"]["start_time_ns"])
+    msgs: dict[str, list] = {}
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        for schema, channel, msg in reader.iter_messages(log_time_order=False):
+            if channel.message_encoding == "cdr":
+                m = msgs.setdefault(channel.topic, [schema, channel, [], []])
+                m[2].append(msg.log_time)
+                m[3].append(cdr_decode(schema.data.decode(), msg.data))
+    layout = {c.topic: c.metadata for _, c, _, _ in msgs.values()}
+    assert set(layout) == {archive.topic_path(t) for t in archive.TOPICS} | {"/til/input_dyno_blocks", "/til/can"}
+    for topic, (_, channel, lts, decoded) in msgs.items():
+        lts = np.array(lts)
+        assert np.all(np.diff(lts) > 0), topic  # strictly monotonic per channel
+        if topic == "/til/can":
+            continue
+        rate = int(channel.metadata["rate_hz"])
+        if channel.metadata["layout"] == "batch":  # the blocks: sample i at first_tick + i * decimation
+            names = [s.name for s in archive.TOPIC_SIGNALS["input_dyno"]]
+            t = np.concatenate([m["first_tick"] + m["decimation"] * np.arange(len(m[names[0]])) for m in decoded])
+            assert np.array_equal(lts, start_ns + t[::100] * 250_000)  # one message per 25 ms block
+            cols = {n: np.concatenate([m[n] for m in decoded]) for n in names}
+        else:
+            t = np.array([m["tick"] for m in decoded])
+            assert np.array_equal(lts, start_ns + t * 250_000)  # log time = the sample's time
+            assert [m["time_s"] for m in decoded] == (t * 250e-6).tolist()
+            cols = {s.name: np.array([m[s.name] for m in decoded]) for s in archive.TOPIC_SIGNALS[
+                channel.metadata["topic"]]}
+        assert abs(len(t) - ticks / 4000 * rate) <= 1, (topic, len(t), rate)
+        assert np.array_equal(t, np.arange(4000 // rate, ticks + 1, 4000 // rate)), topic  # rows end their tick
+        # values equal to til sim's trace up to the scenario's end (where til sim stops)
+        common, i_ref, i_got = np.intersect1d(ref_ticks, t, return_indices=True)
+        assert len(common) == np.count_nonzero(t <= ref_ticks[-1]) > 0, topic
+        for name, v in cols.items():
+            np.testing.assert_array_equal(v[i_got], ref.trace[name][i_ref], err_msg=f"{topic} {name}")
+    # CAN: each node's frames at its DBC period and phase, over the whole run
+    frames = {}
+    for m in msgs["/til/can"][3]:
+        frames.setdefault((m["frame_id"], m["direction"]), []).append(m["tick"])
+    db = cantools.database.load_file(str(can_bus.DBC))
+    ecu_spec, tcu_spec = can_link.load_can_link(can_bus.DBC)
+    for names, spec, direction in ((can_link.ECU_TX, ecu_spec, can_bus.TX), (can_link.TCU_TX, tcu_spec, can_bus.RX)):
+        for fid, period, phase in zip(can_link.message_frame_ids(db, names), spec.msg_period, spec.msg_phase,
+                                      strict=True):
+            got = np.array(frames[(fid, direction)])
+            assert np.array_equal(got, np.arange(phase, ticks, period)), hex(fid)
+    assert sum(map(len, frames.values())) == len(archive.read_can(path))
+    out = subprocess.run([str(Path(sys.executable).with_name("rerun")), "mcap", "check", str(path)],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and "PROBLEM" not in out.stdout, out.stdout
