@@ -3,23 +3,33 @@
 File layout (what a Foxglove / rerun / `mcap` CLI user gets)
 -------------------------------------------------------------
 * Header profile "" (the file mixes ros2msg/CDR and JSON channels, so no single well-known profile fits);
-  library "til-archive/1 mcap-python/<version>". zstd chunks of about 1 MiB uncompressed (a crashed
-  writer loses at most the open chunk, ~1 s of data at the default rates), with message indexes, chunk
-  indexes, statistics and summary offsets, so indexed readers (Foxglove, `mcap info`) seek by time.
+  library "til-archive/2 mcap-python/<version>". zstd chunks of about 1 MiB uncompressed (a crashed
+  writer loses at most the open chunk, ~4 s of data at the default rates; 4 MiB chunks would be 2 %
+  smaller and lose ~17 s), with message indexes, chunk indexes, statistics and summary offsets, so
+  indexed readers (Foxglove, `mcap info`) seek by time.
 * One channel per trace topic of the signal schema `rt_worker/signals.py` except `clock`:
   `/til/vehicle`, `/til/road`, `/til/driver`, `/til/engine`, `/til/input_dyno`, `/til/input_dyno_command`,
-  `/til/transmission`, `/til/output_dyno`, `/til/wheels`. Schema encoding "ros2msg", message encoding
-  "cdr", schema name `til_msgs/msg/<Topic>` (e.g. `til_msgs/msg/InputDyno`): `int64 first_tick`,
-  `int32 decimation`, then one `float64[] <channel>  # [unit] description` per channel in schema order.
-  One message per worker block (25 ms) and topic, holding that block's samples at the topic's rate in
-  columns: sample i is at tick first_tick + i * decimation, sim time = tick * 250 us. log_time
-  (= publish_time) = start_time_ns + first_tick * 250_000 ns. Channel metadata: rate_hz, decimation,
-  tick_s.
-  Why batches and not one message per sample: a sample message costs ~28 bytes of record header and
-  message index beside 8 bytes a value (float64 physics barely compresses), which made a full FTP-75
-  800 MB at these rates and ~4.6 us of Python per message (a 4 kHz run needs ~9000 a second); batches
-  cut both by 100x. Foxglove opens them (Raw Messages; Plot with `.channel[:]` per message); for time
-  plots of a whole run the `.rrd` beside the archive is the view made for that.
+  `/til/transmission`, `/til/output_dyno`, `/til/wheels`: one message per sample at the topic's rate, so
+  Foxglove's Plot shows `/til/engine.engine_speed_rpm` against time. Schema encoding "ros2msg", message
+  encoding "cdr", schema name `til_msgs/msg/<Topic>` (e.g. `til_msgs/msg/Engine`): `int64 tick`,
+  `float64 time_s` (= tick * 250e-6, to plot against sim seconds), then one `float64 <channel>  # [unit]
+  description` per channel in schema order (all 8-aligned: 4 + 8 * (2 + channels) bytes, no padding).
+  log_time = publish_time = start_time_ns + tick * 250_000 ns. Channel metadata: rate_hz, decimation,
+  tick_s, layout ("sample"), topic.
+* A topic above BLOCKS_ABOVE_HZ (1 kHz; by default input_dyno at 4 kHz, the torque pulse) is whole on
+  `/til/<topic>_blocks`, one message per worker block (25 ms), schema `til_msgs/msg/<Topic>Block`:
+  `int64 first_tick`, `int32 decimation`, then one `float64[] <channel>` per channel holding the block's
+  samples (sample i at tick first_tick + i * decimation; log_time from first_tick; layout "batch"); beside
+  it `/til/<topic>` one message per sample at PLOT_HZ (250 Hz). Foxglove plots the 4 kHz pulse of one block
+  as `/til/input_dyno_blocks.input_torque_airgap_nm[:]`; the readers here read the blocks (lossless).
+  Why: a sample message costs its record header (31 bytes, compressed to a few) and a 16-byte message
+  index (not compressed; Foxglove's indexed reader needs it) beside 8 bytes a value that float64 physics
+  barely compresses, and ~5 us of Python in mcap's add_message. Measured on a whole FTP-75 with its CAN
+  frames (benchmarks/archive_layout.py, benchmarks/README.md "Archive layout (issue 15)"): every topic per
+  sample, 4 kHz included, 515 MB and 67 ms CPU per second of run; this layout 269 MB (over the issue's
+  250 MB: the CAN frames alone are ~26 MB) and 38 ms; with a 500 Hz plot channel 290 MB, 42 ms.
+  Files of til-archive/1 (every topic in blocks, on `/til/<topic>`) read as well: the readers take each
+  channel's layout from its schema.
 * Rates (DEFAULT_RATES_HZ): a topic at rate r keeps the worker rows whose tick is a multiple of 4000 / r;
   the samples are exact (no averaging), so every topic is lossless at its own rate.
 * `/til/can`: ros2msg/CDR `til_msgs/msg/CanFrame` (int64 tick, uint32 frame_id, uint8 direction,
@@ -31,8 +41,10 @@ File layout (what a Foxglove / rerun / `mcap` CLI user gets)
   events: {"type": "gap", expected_seq, got_seq, missing_blocks, sim_time_s} before a block that
   follows dropped blocks, {"type": "skipped_block", ...} for a duplicate / out-of-order block (not
   written), {"type": "archive_warning", ...} once if time_s is not exactly tick * 250e-6.
-* Metadata records: "til.run" (the caller's keys, all str, plus archive_format = "til-archive/1",
-  start_time_ns, tick_s, rates_hz (JSON), which win over caller keys of the same name), written first;
+* Metadata records: "til.run" (the caller's keys, all str, plus archive_format = "til-archive/2",
+  start_time_ns, tick_s, rates_hz (JSON: each topic's lossless rate), channel_rates_hz (JSON: each trace
+  channel's rate, `input_dyno_blocks` and the plot channel included), which win over caller keys of the
+  same name), written first;
   "til.summary" at close (summary: JSON of the run summary, end_state, stats: JSON of the writer's
   counters). A file without "til.run" is not an archive.
 
@@ -40,7 +52,8 @@ API: ArchiveWriter (write_block, write_can, write_event, stats, flush, close, co
 readers read_topics, iter_topics (windows, bounded memory), read_events, read_can, read_metadata,
 topic_layout. Readers take closed files (indexed) and unclosed ones (streamed up to the last whole chunk).
 
-Checked with: mcap's own reader, mcap_ros2's ros2msg parser + CDR decoder, and `rerun mcap convert`,
+Checked with: mcap's own reader, a CDR decode from the schema text alone (tests/backend/services/test_record.py;
+mcap_ros2 is not in the environment), and `rerun mcap convert`,
 which decodes every topic by ROS 2 reflection into one struct per message (e.g. component
 `til_msgs.msg.Engine:message`) on the message_log_time timeline; `rerun mcap check` finds no issues.
 Foxglove shows log times as dates: start_time_ns = 0 puts the run at 1970-01-01 (sim time = seconds
@@ -86,16 +99,16 @@ READABLE_FORMATS = ("til-archive/1", FORMAT)  # /1: every trace topic in blocks,
 TICK_S = TICK_PERIOD_S
 TICK_NS = round(TICK_PERIOD_S * 1e9)
 
-# Hz per topic, for long cycles (a full FTP-75 ~190 MB): input_dyno (air-gap and shaft torque, crank angle)
+# Hz per topic, for long cycles (a full FTP-75: 269 MB with CAN): input_dyno (air-gap and shaft torque, crank angle)
 # carries the torque pulse (orders 2/4/6, up to 600 Hz at 6000 rpm), so it keeps the full tick rate; engine
 # speed and the half-shaft torques 250 Hz; shift states, wheels, what the model commands the drive (a slow
 # mean setpoint and the k_c factors) and the vehicle 100 Hz; the road schedule 10 Hz. A scenario asks for
 # more where it needs it (`recording.archive_hz`, e.g. 1 kHz half-shaft torques for shift quality). A topic
 # this table does not name is kept at the full tick rate.
-# Sizes (`til backend-bench`, whole FTP-75): with engine/output_dyno at 500 Hz and transmission/wheels at
-# 200 Hz, 221 MB; input_dyno alone is ~130 MB of it: three float64 channels at 4 kHz are 96 kB/s raw and
-# float64 physics barely compresses (zstd level 3 to 15 changes it by 2 %). All topics at 1 kHz and
-# input_dyno at 4 kHz: ~390 MB. COMPACT_RATES_HZ (input_dyno 1 kHz: the pulse only below 500 Hz): < 100 MB.
+# Sizes of the layouts tried: benchmarks/README.md "Archive layout (issue 15)". input_dyno's blocks are ~130 MB
+# of a FTP-75: three float64 channels at 4 kHz are 96 kB/s raw and float64 physics barely compresses (zstd
+# level 3 to 15 changes it by 2 %). (The blocks-only layout before, til-archive/1, without CAN frames: 192 MB
+# at these rates, 221 MB with engine/output_dyno at 500 Hz and transmission/wheels at 200 Hz.)
 DEFAULT_RATES_HZ = {
     "input_dyno": 4000, "engine": 250, "output_dyno": 250, "transmission": 100, "wheels": 100,
     "input_dyno_command": 100, "vehicle": 100, "driver": 100, "road": 10,
@@ -109,7 +122,7 @@ COMPACT_RATES_HZ = {
 # a-sample channel /til/<topic> (measured in benchmarks/README.md, "Archive layout (issue 15)": a sample message
 # costs its record header and a 16-byte message index, so 4 kHz per sample would not fit a FTP-75 in 250 MB)
 BLOCKS_ABOVE_HZ = 1000
-PLOT_HZ = 500
+PLOT_HZ = 250
 BLOCKS_SUFFIX = "_blocks"
 
 TOPICS = tuple(dict.fromkeys(s.topic for s in SIGNALS if s.topic != "clock"))
@@ -297,9 +310,10 @@ class ArchiveWriter:
             if not n:
                 continue
             if kind == SAMPLE:
-                raws.append(encode_samples(ticks[keep], block[keep][:, cols], TICK_S).tobytes())
+                enc = encode_samples(ticks[keep], block[keep][:, cols], TICK_S)
+                raws.append(enc.tobytes())
                 lts.append(ticks[keep])
-                sizes.append(np.full(n, 20 + 8 * len(cols)))
+                sizes.append(np.full(n, enc.itemsize))
             else:
                 raws.append(encode_batch(int(ticks[keep[0]]), decim, block[keep][:, cols]))
                 lts.append(ticks[keep[:1]])

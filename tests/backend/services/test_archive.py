@@ -83,11 +83,12 @@ def test_round_trip_is_exact_at_each_topic_rate(tmp_path):
     # ticks 1..4000: multiples of 2 (2000 Hz), 4 (1 kHz), 40 (100 Hz), 400 (10 Hz)
     assert counts == {"input_dyno": 2000, "input_dyno_command": 1000, "engine": 1000, "output_dyno": 1000,
                       "transmission": 1000, "wheels": 1000, "vehicle": 100, "road": 10, "driver": 100}
-    # above 1 kHz a topic is whole in blocks, beside a 500 Hz sample channel for plots
-    assert stats["samples"] == {**counts, "input_dyno_blocks": 2000, "input_dyno": 500}
+    # above 1 kHz a topic is whole in blocks, beside a PLOT_HZ sample channel for plots
+    plot = 4000 // (4000 // archive.PLOT_HZ)
+    assert stats["samples"] == {**counts, "input_dyno_blocks": 2000, "input_dyno": plot}
     assert stats["blocks"] == 40 and stats["gaps"] == 0
     # one message per sample; the blocks one per block
-    assert stats["messages"] == {**counts, "input_dyno_blocks": 40, "input_dyno": 500}
+    assert stats["messages"] == {**counts, "input_dyno_blocks": 40, "input_dyno": plot}
     for topic, a in got.items():
         assert a.dtype.names == ("time_s", *(s.name for s in archive.TOPIC_SIGNALS[topic]))
         assert bits_equal(as_matrix(a), expected(rows, topic, rates[topic])), topic
