@@ -8,7 +8,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from rt_worker.worker.contract import RUN_STATES, SettableName
+from rt_worker.worker.contract import RUN_STATES, LoadingProgress, SettableName
 
 # a named enum (one schema component, one type in a generated client) of the contract's run states, not a copy
 RunState = enum.StrEnum("RunState", {state: state for state in RUN_STATES})
@@ -147,6 +147,9 @@ class RunOut(BaseModel):
         "per item name, label, value, unit, limit, verdict pass/fail/not applicable, t_s of the worst point), "
         "shifts, slip, energy, safety; plus the worker's state, events and timing"))
     live: dict | None = Field(None, description="sim time, blocks, alarms and timing while the run is active")
+    loading: LoadingProgress | None = Field(None, description=(
+        "while the worker loads the run: what it waits on (stage, e.g. a numba compile; step of steps; seconds "
+        "since the load began); null once the run is loaded"))
     downloads: dict[str, str] = Field(default_factory=dict)
 
 

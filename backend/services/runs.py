@@ -85,6 +85,8 @@ class ActiveRun:
     scenario: str = ""
     clock: str = ""
     cancel: str | None = None         # a stop or e-stop came before the start: why the run must not start
+    loading: dict | None = None       # while the worker loads it: its latest `loading` event (contract.LoadingProgress)
+    load_t0: float = field(default_factory=time.monotonic)
     archive_error: str | None = None  # filing failed: the run is stopped and ends aborted with this
 
 
@@ -289,6 +291,15 @@ class RunManager:
         self._action(run_id, user, "set", {"name": name, "value": value, "ok": True})
         return {"name": name, "value": value}
 
+    def loading_info(self, run_id: str) -> dict | None:
+        """What the run's load waits on now (the worker's latest `loading` event; elapsed_s counted here, live,
+        so a long compile's seconds go on between its events); None once the worker has loaded it."""
+        with self._lock:
+            run = self.active
+            if run is None or run.id != run_id or run.loading is None:
+                return None
+            return {**run.loading, "elapsed_s": round(time.monotonic() - run.load_t0, 1)}
+
     def live_info(self, run_id: str) -> dict | None:
         with self._lock:
             run = self.active
@@ -356,16 +367,23 @@ class RunManager:
                 self._on_event(run, header)
 
     def _on_event(self, run: ActiveRun, ev: dict) -> None:
+        kind = ev.get("type")
+        if kind == "loading":  # progress of the load, not part of the run's record: kept and shown, not archived
+            if run.state == "loading":
+                run.loading = c.LoadingProgress.model_validate(ev).model_dump()
+                self.hub.publish_message({"type": "run", "id": run.id, "state": run.state, "scenario": run.scenario,
+                                          "clock": run.clock, "loading": self.loading_info(run.id)})
+            return
         if run.archive is not None:
             run.archive.write_event(ev)
             run.rerun.write_event(ev)
         elif ev.get("type") != "summary" and run.archive_error is None:
             run.pending.append(ev)
-        kind = ev.get("type")
         if kind == "state":
             # an end state is filed with the summary that follows it (_close): a run is never seen ended
             # without its summary
             st = c.parse_event(ev)
+            run.loading = None
             if st.to not in ENDED:
                 run.state = st.to
                 self._update(run.id, state=st.to, reason=st.reason)

@@ -257,7 +257,28 @@ class OperatorEvent(Event):
     wall_time: float
 
 
-EVENTS: dict[str, type[Event]] = {"state": StateEvent, "alarm": AlarmEvent, "operator": OperatorEvent}
+class LoadingProgress(BaseModel):
+    """What a load waits on now (worker/loading.py): the backend keeps the latest on its run (GET /api/runs/{id}
+    `loading`, null once the run is loaded)."""
+
+    stage: str = Field(description="what the load does now, e.g. 'compiling worker.paced.run_paced (numba, ...)'")
+    step: int = Field(ge=1, description="the stage's number, 1..steps")
+    steps: int = Field(ge=1)
+    elapsed_s: float = Field(ge=0, description="seconds since the load began [s]")
+    compiling: str | None = Field(None, description="the numba function being compiled (an empty numba cache: the "
+                                                    "first run after an update), else null")
+    functions_compiled: int = Field(0, ge=0, description="numba functions this compile has done so far")
+
+
+class LoadingEvent(Event, LoadingProgress):
+    """Published only while a run loads (before its tick loop starts): at each stage, as each compile starts,
+    and at most once a second during one."""
+
+    type: Literal["loading"]
+
+
+EVENTS: dict[str, type[Event]] = {"state": StateEvent, "alarm": AlarmEvent, "operator": OperatorEvent,
+                                  "loading": LoadingEvent}
 
 
 def parse_event(event: dict) -> Event:

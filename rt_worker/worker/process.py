@@ -28,6 +28,7 @@ from rt_worker import scenario as scenario_mod
 from rt_worker.worker import contract as c
 from rt_worker.worker import ipc, link_keys
 from rt_worker.worker.can_bus import BusConfig
+from rt_worker.worker.loading import LoadProgress
 from rt_worker.worker.runner import StateMachine, WorkerRun
 
 COMMANDS_PER_TICK = 2  # during a run; an e-stop queued behind a flood still lands within a few ticks
@@ -118,14 +119,16 @@ class Server:
         if name == "load":
             if running:
                 raise RuntimeError(f"load: a run is {self.sm.state}")
-            sc = trusted_scenario(cmd.scenario)
             can = BusConfig.parse(self.can) if self.can else None
             # the new run is built before the old one goes: a load that fails leaves the loaded run as it was.
-            # Its events (the "ready" one comes from inside the build) already carry the new run id.
+            # Its events (its `loading` progress, the "ready" one from inside the build) carry the new run id.
             old_id, self.trace.run_id = self.trace.run_id, cmd.run_id
+            progress = LoadProgress(self.trace.publish_event, log=_log)
             try:
+                sc = trusted_scenario(cmd.scenario)
                 new = WorkerRun(sc, cmd.clock, cmd.bench, cmd.duration_s, can=can, bench_address=self.bench_address,
-                                publisher=self.trace, machine=self.sm, watchdog_s=self.watchdog_s)
+                                publisher=self.trace, machine=self.sm, watchdog_s=self.watchdog_s,
+                                progress=progress)
             except BaseException:
                 self.trace.run_id = old_id
                 raise
@@ -217,6 +220,11 @@ class Server:
         self.commands.close()
         self.trace.close()
         self.gate.close()
+
+
+def _log(line: str) -> None:
+    """A line for the worker's log (its stderr: the backend's DATA/worker.log)."""
+    print(line, file=sys.stderr, flush=True)
 
 
 def die_with_parent(parent_pid: int) -> None:

@@ -43,6 +43,7 @@ from rt_worker.worker.can_bus import BusConfig, CanNode
 from rt_worker.worker.clock import PERIOD_NS, Lateness, RealtimeSetup, busy_wait_until
 from rt_worker.worker.contract import BLOCK_TICKS, TIMING_EVENT_TICKS
 from rt_worker.worker.contract import TRANSITIONS as ALLOWED
+from rt_worker.worker.loading import LoadProgress
 
 END_STATE = {safety.R_END: "finished", safety.R_STOP: "finished", safety.R_ESTOP: "aborted",
              safety.R_ALARM: "aborted", safety.R_SHUTDOWN: "aborted", safety.R_WATCHDOG: "aborted",
@@ -81,7 +82,9 @@ class WorkerRun:
 
     def __init__(self, sc, clock: str = "realtime", bench: str = "inprocess", duration_s: float | None = None,
                  can: BusConfig | None = None, bench_address=None, publisher=None, machine: StateMachine | None = None,
-                 watchdog_s: float | None = None, udp_timeout_s: float | None = None, max_lost: int = 8):
+                 watchdog_s: float | None = None, udp_timeout_s: float | None = None, max_lost: int = 8,
+                 progress: LoadProgress | None = None):
+        """progress: what the load says while it waits (worker/loading.py; default: its events to the publisher)."""
         if clock not in ("realtime", "stepped", "batch"):
             raise ValueError(f"clock must be realtime, stepped or batch, got {clock!r}")
         self.bench = bench_adapters.create(bench, bench_adapters.BenchSettings(clock, bench_address, udp_timeout_s,
@@ -95,14 +98,19 @@ class WorkerRun:
         self.watchdog_s = watchdog_s
         self.ecu = None
         try:
-            self._load(sc, duration_s, can)
+            with progress or LoadProgress(self._emit) as p:
+                self._load(sc, duration_s, can, p)
         except BaseException:
             self.close()
             raise
         self.sm.to("ready", f"scenario '{sc.name}' loaded, {clock} clock, {bench} bench", new_run=True)
 
-    def _load(self, sc, duration_s: float | None, can: BusConfig | None) -> None:
-        self.s = sim.Simulation(sc, duration_s=duration_s)
+    def _load(self, sc, duration_s: float | None, can: BusConfig | None, progress: LoadProgress) -> None:
+        """The load in the stages of worker/loading.py STAGES (a numba compile is said as it starts, in any)."""
+        progress.stage(1)
+        self.s = sim.Simulation(sc, duration_s=duration_s, settle=False)
+        progress.stage(2)
+        self.s._initial_state()   # what settle=True does, said as its own stage (it runs the compiled loop first)
         remote_tcu = self.bench.remote_tcu
         if can is None:
             can = BusConfig("udp_multicast") if remote_tcu else BusConfig("virtual", f"til-{id(self)}")
@@ -120,7 +128,9 @@ class WorkerRun:
         self._ctl = self._cmds = None   # the compiled loop's control slots and command ring while it runs
         self._ring_lost_ticks = 0
         self.command_tick = 0           # the tick the last command took effect on
+        progress.stage(3)
         self._warm()
+        progress.stage(4)
         self.bench.connect(self.s, self.can_config)
         self._reported: set[int] = set()
         self.fault: str | None = None

@@ -32,6 +32,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from rt_worker.worker.loading import CompileWatch
+
 SCENARIO = "ftp75"
 
 
@@ -88,7 +90,7 @@ def _bench_side() -> None:
     from rt_worker import scenario, sim
     from rt_worker.worker import paced
 
-    counter = _CompileCounter()
+    counter = CompileWatch()
     s = sim.Simulation(scenario.load(SCENARIO), duration_s=1.0, settle=False)
 
     def sig(*args):
@@ -154,32 +156,6 @@ def _cache_counts(dispatchers) -> tuple[int, int]:
     return hits, misses
 
 
-class _CompileCounter:
-    """Counts numba's compiles (a function's compile counts the njit functions it compiles inside it too); a
-    function loaded from the cache is no compile."""
-
-    def __init__(self):
-        from numba.core import event
-
-        counter = self
-
-        class Listener(event.Listener):
-            def on_start(self, ev):
-                pass
-
-            def on_end(self, ev):
-                counter.compiles += 1
-
-        self.compiles = 0
-        self._listener = Listener()
-        event.register("numba:compile", self._listener)
-
-    def close(self) -> None:
-        from numba.core import event
-
-        event.unregister("numba:compile", self._listener)
-
-
 def _cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
@@ -197,7 +173,7 @@ def warm(log: Callable[[str], None] | None = None, parallel: bool | None = None)
     side = _BenchSide() if parallel else None
     if side:
         log("til warm: the bench side (plant, wire exchange, bench server) compiles beside it, in a second process")
-    counter = _CompileCounter()
+    counter = CompileWatch()
     results = []
     try:
         for i, ep in enumerate(ENTRY_POINTS, 1):

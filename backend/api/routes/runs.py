@@ -43,7 +43,8 @@ def _downloads(row: RunRow) -> dict[str, str]:
 
 def _out(row: RunRow, manager, model=RunOut):
     fields = {k: getattr(row, k) for k in model.model_fields if hasattr(row, k)}
-    return model(**{**fields, "live": manager.live_info(row.id), "downloads": _downloads(row)})
+    return model(**{**fields, "live": manager.live_info(row.id), "loading": manager.loading_info(row.id),
+                    "downloads": _downloads(row)})
 
 
 def _get(db, run_id: str) -> RunRow:
