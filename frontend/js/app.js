@@ -141,7 +141,7 @@ async function refreshRun(id) {
 // A run from REST: its state, and its alarms (while active: live.alarms; once ended: the summary's trips),
 // so a page opened after a fault still shows it.
 function adoptRun(r) {
-  setRun({ id: r.id, state: r.state, reason: r.reason, scenario: r.scenario_name, clock: r.clock,
+  setRun({ id: r.id, state: r.state, reason: r.reason, scenario: r.scenario_name, clock: r.clock, loading: r.loading,
     atRest: ACTIVE_STATES.has(r.state) ? undefined : restOf(r) });
   const seen = (a) => state.alarms.some((x) => x.channel === a.channel && x.level === a.level);
   for (const a of r.live?.alarms || []) if (!seen(a)) addAlarm(a);
@@ -154,8 +154,11 @@ function onMessage(msg) {
     case "run": {
       const known = state.run?.id === msg.id && state.run.scenario;
       const ended = !ACTIVE_STATES.has(msg.state);
+      // its load's progress (null once loaded); a "loading" message without it leaves the last one shown
+      const loading = "loading" in msg || msg.state !== "loading" ? { loading: msg.loading ?? null } : {};
       // an ended run's rest comes from its summary (REST), so until then it is not known
       setRun({ id: msg.id, state: msg.state, reason: msg.reason || "", ...(msg.scenario ? { scenario: msg.scenario } : {}),
+        ...loading,
         ...(ended && state.run?.state !== msg.state ? { atRest: undefined } : {}) });
       if ((!known && !msg.scenario) || (ended && state.run.atRest === undefined)) refreshRun(msg.id);
       break;

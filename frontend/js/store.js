@@ -8,7 +8,7 @@ const listeners = new Map();
 
 export const state = {
   me: null, // {name, role}
-  run: null, // {id, state, reason, scenario, clock}
+  run: null, // {id, state, reason, scenario, clock, loading: what its load waits on (contract.LoadingProgress)}
   alarms: [], // alarms of the current / last run: {level, channel, value, low, high, sim_time_s, text}
   link: { status: "closed", detail: "" },
   timing: null, // the latest timing broadcast

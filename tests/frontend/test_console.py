@@ -9,6 +9,7 @@ import base64
 import json
 import re
 import shutil
+import time
 import uuid
 from pathlib import Path
 
@@ -101,6 +102,71 @@ def console(browser, warm_backend, tokens):
     yield open_
     for c in made:
         c.close()
+
+
+@pytest.fixture(scope="module")
+def cold_load(backend_factory, browser, tmp_path_factory):
+    """One run loaded by a worker with an EMPTY numba cache (the first run after an update, `til warm` not run):
+    numba compiles the real-time loop first, about a minute here. GET /api/runs/{id} and a console page are looked
+    at twice a second while it loads; then the run goes on to its end."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("NUMBA_CACHE_DIR", str(tmp_path_factory.mktemp("numba-cold")))
+        cold = backend_factory()   # its worker takes this environment as it spawns
+    c = Console(browser, cold, cold.admin_token)
+    api = cold.client()
+    r = api.post("/api/runs", json={"scenario": "ftp75", "clock": "realtime", "duration_s": 0.5})
+    assert r.status_code == 201, r.text
+    run_id = r.json()["id"]
+    seen_api, seen_page, shot = [], [], False
+    deadline = time.monotonic() + 600
+    while time.monotonic() < deadline:
+        run = api.get(f"/api/runs/{run_id}").json()
+        if run["state"] != "loading":
+            break
+        if run["loading"] is not None:
+            seen_api.append(run["loading"])
+        if c.page.locator("#live-loading").is_visible():
+            seen_page.append({"state": c.page.text_content("#live-state"),
+                              "stage": c.page.text_content("#live-loading-stage"),
+                              "detail": c.page.text_content("#live-loading-detail"),
+                              "bar": c.page.eval_on_selector("#live-loading-bar > div", "e => e.style.width")})
+            if not shot and "compiling" in seen_page[-1]["stage"]:
+                c.shot("live-loading")
+                shot = True
+        time.sleep(0.5)
+    ended = cold.wait_run(run_id, timeout_s=300)
+    yield {"backend": cold, "run": ended, "api": seen_api, "page": seen_page, "console": c}
+    c.close()
+
+
+@pytest.mark.slow
+def test_a_cold_load_names_its_compile_in_the_run_api_until_the_run_is_loaded(cold_load):
+    seen = cold_load["api"]
+    compiles = [s for s in seen if s["compiling"] == "worker.paced.run_paced"]
+    assert compiles, f"no loading stage named the compile while the run loaded: {seen}"
+    assert compiles[-1]["stage"] == "compiling worker.paced.run_paced (numba, first run after an update)"
+    assert all(s["steps"] == 4 and 1 <= s["step"] <= 4 for s in seen), seen
+    assert compiles[-1]["functions_compiled"] > 0   # the compile's progress goes out while it goes on
+    elapsed = [s["elapsed_s"] for s in seen]
+    assert elapsed == sorted(elapsed) and elapsed[-1] > 5.0, elapsed   # the seconds go on during the compile
+    assert cold_load["run"]["state"] == "finished", cold_load["run"]
+    assert cold_load["run"]["loading"] is None
+    log = (cold_load["backend"].settings.data_dir / "worker.log").read_text()
+    assert "loading [2/4] compiling worker.paced.run_paced (numba, first run after an update)" in log
+
+
+@pytest.mark.slow
+def test_the_loading_reason_is_visible_in_the_state_card_while_a_load_waits(cold_load):
+    seen = cold_load["page"]
+    compiling = [s for s in seen if s["stage"] == "compiling worker.paced.run_paced (numba, first run after an update)"]
+    assert compiling, f"the state card never showed the compile while the run loaded: {seen}"
+    s = compiling[-1]
+    assert s["state"] == "loading"
+    assert re.fullmatch(r"stage 2 of 4 · \d+ numba functions compiled · \d+ s so far", s["detail"]), s
+    assert s["bar"] == "50%"
+    page = cold_load["console"].page
+    expect(page.locator("#live-state")).to_have_text("finished", timeout=STATE_TIMEOUT_MS)
+    expect(page.locator("#live-loading")).to_be_hidden()
 
 
 def start_from_page(c: Console, duration_s: float, clock: str = "realtime") -> str:

@@ -12,6 +12,7 @@ let charts = null;
 let aid = null;
 let lastState = null;
 let lastRunId = null;
+let loadingTimer = null; // while a load waits: its seconds go on between the worker's loading messages
 const PHASES = ["none", "fill", "torque", "inertia", "end"];
 const SCENARIO_KEY = "til.liveScenario";
 
@@ -174,6 +175,7 @@ async function onRun(run) {
   big.className = `big-state ${stateClass(run.state)}`;
   big.dataset.state = run.state;
   $("#live-reason").textContent = run.reason || "";
+  renderLoading(run.state === "loading" ? run.loading : null);
   const rest = $("#live-rest"); // from the summary's safety.at_rest only (store.js restOf), never the reason text
   rest.textContent = ACTIVE_STATES.has(run.state) ? "" : run.atRest === true ? "at rest (measured)"
     : run.atRest === false ? "NOT confirmed at rest" : "rest: checking…";
@@ -202,6 +204,30 @@ async function onRun(run) {
     state.run.clock = detail.clock;
     $("#live-clock").textContent = detail.clock;
   }
+}
+
+// What a load waits on (the worker's stage, step of steps, the numba function it compiles), with a bar of the
+// steps and its seconds, counted on here between messages.
+function renderLoading(l) {
+  clearInterval(loadingTimer);
+  loadingTimer = null;
+  const box = $("#live-loading");
+  box.hidden = !l;
+  if (!l) return;
+  box.dataset.step = String(l.step);
+  $("#live-loading-stage").textContent = l.stage;
+  const bar = $("#live-loading-bar");
+  bar.title = `stage ${l.step} of ${l.steps}`;
+  bar.firstElementChild.style.width = `${(100 * l.step) / l.steps}%`;
+  const since = performance.now();
+  const detail = () => {
+    const s = l.elapsed_s + (performance.now() - since) / 1000;
+    $("#live-loading-detail").textContent = [`stage ${l.step} of ${l.steps}`,
+      l.compiling ? `${l.functions_compiled} numba functions compiled` : null, `${fmt(s, 0, "s")} so far`]
+      .filter(Boolean).join(" · ");
+  };
+  detail();
+  loadingTimer = setInterval(detail, 1000);
 }
 
 function renderAlarms(alarms) {
