@@ -175,7 +175,7 @@ async function onRun(run) {
   big.className = `big-state ${stateClass(run.state)}`;
   big.dataset.state = run.state;
   $("#live-reason").textContent = run.reason || "";
-  renderLoading(run.state === "loading" ? run.loading : null);
+  renderLoading(run.loading); // (null once loaded: the backend and the run message say so)
   const rest = $("#live-rest"); // from the summary's safety.at_rest only (store.js restOf), never the reason text
   rest.textContent = ACTIVE_STATES.has(run.state) ? "" : run.atRest === true ? "at rest (measured)"
     : run.atRest === false ? "NOT confirmed at rest" : "rest: checking…";
