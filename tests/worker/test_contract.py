@@ -116,6 +116,10 @@ def test_events_parse_into_their_models():
                         "wall_time": 1.0, "sim_time_s": None, "run": "r1"})
     assert isinstance(ev, c.StateEvent) and ev.from_ == "idle" and ev.to == "ready" and ev.run == "r1"
     assert type(c.parse_event({"type": "timing", "ticks": 3})) is c.Event
+    ld = c.parse_event({"type": "loading", "stage": "compiling worker.paced.run_paced (numba, ...)",
+                        "step": 2, "steps": 4, "elapsed_s": 3.5, "compiling": "worker.paced.run_paced",
+                        "functions_compiled": 12, "run": "r1"})
+    assert isinstance(ld, c.LoadingEvent) and ld.step == 2 and ld.compiling == "worker.paced.run_paced"
     with pytest.raises(ValidationError):
         c.parse_event({"type": "state", "seq": 0, "from": "idle", "to": "warp", "reason": "", "wall_time": 1.0})
 
