@@ -25,6 +25,8 @@ LAYOUTS = {  # name: ArchiveWriter keywords (the default rates in every layout)
     "every topic per sample (4 kHz input_dyno too)": {"blocks_above_hz": 4000},
     "per sample, input_dyno in 4 kHz blocks + 500 Hz per sample": {"plot_hz": 500},
     "per sample, input_dyno in 4 kHz blocks + 250 Hz per sample (default)": {},
+    "per sample, input_dyno in 4 kHz blocks + 100 Hz per sample": {"plot_hz": 100},
+    "as the last, engine and output dynos 200 Hz": {"plot_hz": 100, "rates_hz": {"engine": 200, "output_dyno": 200}},
 }
 
 
