@@ -30,6 +30,7 @@ from backend.api.routes import (
 )
 from backend.db import Database
 from backend.schemas import ERRORS
+from backend.services import live as live_service
 from backend.services.calibration import CalibrationManager
 from backend.services.catalog import BodyError, NotFound
 from backend.services.live import LiveHub
@@ -94,7 +95,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                   generate_unique_id_function=lambda route: route.name,
                   description="Transmission-in-the-loop test cell: scenarios, drive cycles, schedules, runs and "
                               "their archives. Every route needs `Authorization: Bearer <token>` except "
-                              "/api/health; roles viewer < operator < admin.")
+                              "/api/health; roles viewer < operator < admin. The live WebSocket (/api/live: "
+                              "trace frames, run state, alarms) is described in `x-websocket`.")
+    plain_openapi = app.openapi
+
+    def openapi() -> dict:  # FastAPI's document, plus the WebSocket it has no place for
+        doc = plain_openapi()
+        doc.setdefault("x-websocket", live_service.describe())
+        return doc
+
+    app.openapi = openapi
 
     # added first, so it runs inside limit_body: a body too long by its length is refused before it is read
     app.add_middleware(FiniteJSON, max_bytes=MAX_BODY_BYTES)

@@ -129,10 +129,3 @@ def validate(body: dict, loc: list) -> tuple[scenario_mod.Scenario, str]:
     except (ParamError, ValueError, TypeError) as e:
         raise error([*loc, "overrides"], str(e)) from None
     return sc, ps.sha256
-
-
-def check_schedules(body: dict, loc: list) -> dict:
-    try:
-        return scenario_mod.Schedules.model_validate(body).model_dump(mode="json")
-    except ValidationError as e:
-        raise pydantic_errors(e, loc) from None

@@ -35,8 +35,8 @@ Server -> client, text (JSON objects, always with a "type"):
     Broadcasts: whatever the backend passes to `LiveHub.publish_message` (run state changes, alarms with their
     level, timing figures...), unchanged except that NaN/inf become null. Only sent to clients with a
     subscription. Each client has its own queue of these, separate from the frames, and they are sent before
-    any queued frame. Types "run" (the run service's run state: {"type": "run", "id", "state", "reason"}),
-    "state" (the worker's state event) and "timing" are coalesced per type: a newer one replaces an older one
+    any queued frame. Types "run" (the run service's run state: {"type": "run", "id", "state", "reason"})
+    and "timing" are coalesced per type: a newer one replaces an older one
     still queued for that client (so a slow client ends with the current state, not a backlog; a client that
     keeps up sees every one), and the latest of each is sent to a client right after it subscribes. Other
     types (alarms, errors, operator events) are never coalesced; when a client's queue (64) is full the
@@ -101,10 +101,13 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
+from pydantic import Field
+from pydantic.json_schema import models_json_schema
 
+from backend.schemas import LIVE_MESSAGES, Strict
 from rt_worker.signals import N_CHANNELS, NAMES, SIGNALS
 from rt_worker.worker.contract import TICK_HZ
 
@@ -123,8 +126,44 @@ MAX_MESSAGES = 64
 MAX_REPLIES = 64  # replies (subscribed, error) waiting for one client; past that it is closed (1008)
 CLOSE_UNAUTHORIZED = 4401
 CLOSE_NOT_READING = 1008
-COALESCED_TYPES = frozenset({"run", "state", "timing"})
+COALESCED_TYPES = frozenset({"run", "timing"})
 _U32 = 0xFFFFFFFF
+
+
+class LiveSubscribe(Strict):
+    """Client -> server: (re)subscribe; replaces the previous subscription."""
+    type: Literal["subscribe"]
+    channels: list[str] = Field(min_length=1, description="distinct signal names (GET /api/signals), in the order "
+                                                          "the binary frames carry them")
+    points_per_s: float = Field(200.0, ge=POINTS_PER_S_RANGE[0], le=POINTS_PER_S_RANGE[1],
+                                description="buckets per second of simulated time [1/s]")
+    max_frame_hz: float = Field(30.0, ge=MAX_FRAME_HZ_RANGE[0], le=MAX_FRAME_HZ_RANGE[1],
+                                description="binary frames per second of wall time at most [Hz]")
+
+
+def describe() -> dict:
+    """The WebSocket for the OpenAPI document (its `x-websocket`): URL, auth, close codes, frame layout and the
+    JSON Schema of every text message, from the models the protocol uses (backend/schemas.py)."""
+    ref = "#/x-websocket/$defs/{model}"
+    models = [(LiveSubscribe, "validation"), *((m, "serialization") for m in LIVE_MESSAGES.values())]
+    keys, defs = models_json_schema(models, ref_template=ref)
+    return {
+        "url": "/api/live",
+        "auth": "?token=<token> (browsers cannot set headers on a WebSocket) or Authorization: Bearer <token>; "
+                "any role",
+        "close_codes": {str(CLOSE_UNAUTHORIZED): "no valid token, or the session's token was revoked",
+                        str(CLOSE_NOT_READING): f"the client did not read its replies (more than {MAX_REPLIES})"},
+        "client_messages": {"subscribe": keys[(LiveSubscribe, "validation")]},
+        "server_messages": {t: keys[(m, "serialization")] for t, m in LIVE_MESSAGES.items()},
+        "coalesced": sorted(COALESCED_TYPES),
+        "binary_frames": {"header": f"little-endian struct {FRAME_HEADER.format!r} ({FRAME_HEADER.size} bytes): "
+                                    "magic, version, channels C, buckets n, seq, frames dropped, buckets dropped, "
+                                    "wall time [Unix s], subscription, bucket_ticks",
+                          "magic": FRAME_MAGIC.decode(), "version": FRAME_VERSION,
+                          "body": "f64 t[n] (bucket start, simulated time [s]), then per channel f32 min[n], "
+                                  "f32 max[n]; values in the channel's unit"},
+        "$defs": defs["$defs"],
+    }
 
 
 # -------------------------------------------------------------------------------------------- decimation
@@ -459,8 +498,9 @@ class LiveHub:
     def publish_message(self, msg: dict) -> None:
         """Send a JSON object (it must have a "type") to every subscribed client; see the module docstring
         for the queueing. Encoded once, here, so a bad message fails in the caller."""
-        if not isinstance(msg, dict) or not isinstance(msg.get("type"), str):
-            raise ValueError("a live message is a dict with a string 'type'")
+        if not isinstance(msg, dict) or msg.get("type") not in LIVE_MESSAGES:
+            raise ValueError(f"a live message is a dict with a 'type' of {', '.join(LIVE_MESSAGES)} "
+                             "(backend/schemas.py LIVE_MESSAGES, which the OpenAPI documents)")
         text = json.dumps(_finite_json(msg), allow_nan=False, separators=(",", ":"))
         kind = msg["type"] if msg["type"] in COALESCED_TYPES else None
         try:
@@ -566,7 +606,7 @@ def _validate(channels: Any, points_per_s: Any, max_frame_hz: Any) -> tuple[tupl
 
 # --------------------------------------------------------------------------------------------- session
 
-_SUBSCRIBE_KEYS = {"type", "channels", "points_per_s", "max_frame_hz"}
+_SUBSCRIBE_KEYS = set(LiveSubscribe.model_fields)
 
 
 class _NotReading(Exception):
@@ -613,8 +653,8 @@ async def live_session(websocket, hub: LiveHub, first_message: dict | None = Non
         if extra:
             return reply({"type": "error", "error": "unknown field(s): " + ", ".join(extra), "reply_to": reply_to})
         try:
-            new = hub.resubscribe(sub, msg.get("channels"), msg.get("points_per_s", 200.0),
-                                  msg.get("max_frame_hz", 30.0))
+            new = hub.resubscribe(sub, msg.get("channels"), *(msg.get(k, LiveSubscribe.model_fields[k].default)
+                                                              for k in ("points_per_s", "max_frame_hz")))
         except ValueError as e:
             return reply({"type": "error", "error": str(e), "reply_to": reply_to})
         sub = new

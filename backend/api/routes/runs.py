@@ -6,7 +6,7 @@ from typing import Annotated, Literal
 from urllib.parse import parse_qsl, quote, urlencode
 
 from fastapi import APIRouter, Depends, HTTPException, Query
-from fastapi.responses import FileResponse, HTMLResponse
+from fastapi.responses import FileResponse, HTMLResponse, Response
 from sqlalchemy import select
 
 from backend import auth
@@ -14,6 +14,7 @@ from backend.api.deps import DB, CsvQuery, Downloader, Manager, Operator, Ticket
 from backend.db import OperatorAction, RunRow
 from backend.schemas import (
     ActionOut,
+    ErrorOut,
     RunDetail,
     RunIn,
     RunOut,
@@ -166,12 +167,15 @@ def _archived(run_id: str, db: DB) -> Path:
 
 
 # before /runs/{run_id}/{kind}, which would take "report" for a file kind (a 422)
-@router.get("/runs/{run_id}/report", response_class=HTMLResponse, summary="The run's report, to read or print",
+# response_class Response (no media type of its own), the page's declared in responses: with HTMLResponse the
+# OpenAPI would give the JSON error answers text/html too, and a generated client would parse them as that
+@router.get("/runs/{run_id}/report", response_class=Response, summary="The run's report, to read or print",
             description="One self-contained HTML page (inline CSS and SVG plots) that prints to PDF on A4: the run, "
                         "its parameter set (sha256) and software version, summary, validity results, events and "
                         "plots of the main channels from its archive.",
-            responses={404: {"description": "no such run, or it has no archive"},
-                       409: {"description": "the run is still active"}})
+            responses={200: {"content": {"text/html": {"schema": {"type": "string"}}}},
+                       404: {"model": ErrorOut, "description": "no such run, or it has no archive"},
+                       409: {"model": ErrorOut, "description": "the run is still active"}})
 def get_run_report(run_id: str, db: DB, _: Viewer) -> HTMLResponse:
     row = _get(db, run_id)
     mcap = _archive(row)

@@ -18,7 +18,7 @@ def _out(row: ScenarioRow) -> ScenarioOut:
 def _checked(db, item: ScenarioIn) -> dict:
     """The body as it will be stored (with its references, not their content), after validating the content;
     the scenario's own name is the resource's name."""
-    body = {**item.body, "name": item.name}
+    body = {**item.body.model_dump(mode="json", exclude_unset=True), "name": item.name}
     catalog.validate(catalog.resolve(db, body, ["body", "body"]), ["body", "body"])
     return body
 
@@ -48,7 +48,7 @@ def get_scenario(ref: str, db: DB, _: Viewer) -> ScenarioOut:
 @router.post("/validate", response_model=ValidationOut, summary="Validate a scenario without saving it",
              description="Answers 200 with the resolved scenario when it would run, 422 naming the field otherwise.")
 def validate_scenario(item: ScenarioIn, db: DB, _: Viewer) -> ValidationOut:
-    body = {**item.body, "name": item.name}
+    body = {**item.body.model_dump(mode="json", exclude_unset=True), "name": item.name}
     resolved = catalog.resolve(db, body, ["body", "body"])
     sc, sha = catalog.validate(resolved, ["body", "body"])
     return ValidationOut(valid=True, name=sc.name, parameter_set_sha256=sha, duration_s=sc.duration_s,

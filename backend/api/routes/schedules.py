@@ -4,7 +4,6 @@ from sqlalchemy import select
 from backend.api.deps import DB, Id, Operator, Viewer
 from backend.db import ScheduleRow, now
 from backend.schemas import ScheduleIn, ScheduleOut
-from backend.services import catalog
 
 router = APIRouter(prefix="/schedules", tags=["schedules"],
                    responses={422: {"description": "the schedule's error, located at its field"}})
@@ -30,7 +29,7 @@ def get_schedule(sid: Id, db: DB, _: Viewer) -> ScheduleOut:
 @router.post("", response_model=ScheduleOut, status_code=201,
              summary="Store a schedule; a scenario uses it with \"schedules\": \"<name>\"")
 def create_schedule(item: ScheduleIn, db: DB, who: Operator) -> ScheduleOut:
-    body = catalog.check_schedules(item.body, ["body", "body"])
+    body = item.body.model_dump(mode="json")
     if db.scalar(select(ScheduleRow.id).where(ScheduleRow.name == item.name)):
         raise HTTPException(409, f"name: a schedule '{item.name}' exists already")
     row = ScheduleRow(name=item.name, body=body, created_by=who.name)
@@ -44,7 +43,7 @@ def update_schedule(sid: Id, item: ScheduleIn, db: DB, _: Operator) -> ScheduleO
     row = db.get(ScheduleRow, sid)
     if row is None:
         raise HTTPException(404, f"no schedule with id {sid}")
-    body = catalog.check_schedules(item.body, ["body", "body"])
+    body = item.body.model_dump(mode="json")
     if db.scalar(select(ScheduleRow.id).where(ScheduleRow.name == item.name, ScheduleRow.id != sid)):
         raise HTTPException(409, f"name: a schedule '{item.name}' exists already")
     row.name, row.body, row.updated_at = item.name, body, now()

@@ -347,9 +347,9 @@ def test_publish_message_reaches_every_client_before_frames_and_is_bounded():
         b = hub.subscribe(["gear"])
         hub.publish_block(make_rows(np.arange(1, 101)), 1.0)  # a frame is queued first...
         th = threading.Thread(target=lambda: [hub.publish_message(m) for m in (
-            {"type": "state", "from": "ready", "to": "running"},
+            {"type": "run", "id": "r1", "state": "running"},
             {"type": "alarm", "level": "alarm", "channel": "input_shaft_torque_nm", "value": math.inf},
-            {"type": "state", "from": "running", "to": "stopping"})])
+            {"type": "run", "id": "r1", "state": "stopping"})])
         th.start()
         th.join()
         await asyncio.sleep(0.01)
@@ -358,19 +358,19 @@ def test_publish_message_reaches_every_client_before_frames_and_is_bounded():
             texts = [json.loads(i) for i in items if isinstance(i, str)]
             assert isinstance(items[-1], bytes)  # ...but messages go before frames
             # the two states were still queued together: only the latest is kept, after the alarm
-            assert [m["type"] for m in texts] == ["alarm", "state"] and texts[1]["to"] == "stopping"
+            assert [m["type"] for m in texts] == ["alarm", "run"] and texts[1]["state"] == "stopping"
             assert texts[0]["value"] is None  # inf is not JSON
         # a client subscribing later gets the current state at once
         c = hub.subscribe(["gear"])
-        assert json.loads(c.get_nowait())["to"] == "stopping"
+        assert json.loads(c.get_nowait())["state"] == "stopping"
         # a client that never reads: at most 64 queued, the oldest alarms dropped and counted, state kept
-        hub.publish_message({"type": "state", "from": "stopping", "to": "finished"})
+        hub.publish_message({"type": "run", "id": "r1", "state": "finished"})
         for i in range(100):
             hub.publish_message({"type": "alarm", "level": "warning", "i": i})
         await asyncio.sleep(0.01)
         msgs = [json.loads(m) for m, _ in c.messages]
         assert len(msgs) == 64 and c.messages_dropped == 100 - 63
-        assert msgs[0] == {"type": "state", "from": "stopping", "to": "finished"} and msgs[-1]["i"] == 99
+        assert msgs[0] == {"type": "run", "id": "r1", "state": "finished"} and msgs[-1]["i"] == 99
         with pytest.raises(ValueError):
             hub.publish_message({"level": "alarm"})
 
