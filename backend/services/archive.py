@@ -20,14 +20,16 @@ File layout (what a Foxglove / rerun / `mcap` CLI user gets)
   `/til/<topic>_blocks`, one message per worker block (25 ms), schema `til_msgs/msg/<Topic>Block`:
   `int64 first_tick`, `int32 decimation`, then one `float64[] <channel>` per channel holding the block's
   samples (sample i at tick first_tick + i * decimation; log_time from first_tick; layout "batch"); beside
-  it `/til/<topic>` one message per sample at PLOT_HZ (250 Hz). Foxglove plots the 4 kHz pulse of one block
+  it `/til/<topic>` one message per sample at PLOT_HZ (100 Hz). Foxglove plots the 4 kHz pulse of one block
   as `/til/input_dyno_blocks.input_torque_airgap_nm[:]`; the readers here read the blocks (lossless).
   Why: a sample message costs its record header (31 bytes, compressed to a few) and a 16-byte message
   index (not compressed; Foxglove's indexed reader needs it) beside 8 bytes a value that float64 physics
   barely compresses, and ~5 us of Python in mcap's add_message. Measured on a whole FTP-75 with its CAN
   frames (benchmarks/archive_layout.py, benchmarks/README.md "Archive layout (issue 15)"): every topic per
-  sample, 4 kHz included, 515 MB and 67 ms CPU per second of run; this layout 269 MB (over the issue's
-  250 MB: the CAN frames alone are ~26 MB) and 38 ms; with a 500 Hz plot channel 290 MB, 42 ms.
+  sample, 4 kHz included, 515 MB and 67 ms CPU per second of run; with a 500 Hz plot channel 290 MB, 42 ms;
+  250 Hz 269 MB (over the issue's 250 MB: the CAN frames alone are ~26 MB); so the plot channel is 100 Hz and
+  the engine and output dynos 200 Hz (a 124 s stretch scaled to the cycle: 238 MB, against 262 MB for the 250 Hz
+  layout in the same run).
   Files of til-archive/1 (every topic in blocks, on `/til/<topic>`) read as well: the readers take each
   channel's layout from its schema.
 * Rates (DEFAULT_RATES_HZ): a topic at rate r keeps the worker rows whose tick is a multiple of 4000 / r;
@@ -99,9 +101,9 @@ READABLE_FORMATS = ("til-archive/1", FORMAT)  # /1: every trace topic in blocks,
 TICK_S = TICK_PERIOD_S
 TICK_NS = round(TICK_PERIOD_S * 1e9)
 
-# Hz per topic, for long cycles (a full FTP-75: 269 MB with CAN): input_dyno (air-gap and shaft torque, crank angle)
-# carries the torque pulse (orders 2/4/6, up to 600 Hz at 6000 rpm), so it keeps the full tick rate; engine
-# speed and the half-shaft torques 250 Hz; shift states, wheels, what the model commands the drive (a slow
+# Hz per topic, for long cycles (a full FTP-75 within 250 MB with CAN): input_dyno (air-gap and shaft torque, crank
+# angle) carries the torque pulse (orders 2/4/6, up to 600 Hz at 6000 rpm), so it keeps the full tick rate; engine
+# speed and the half-shaft torques 200 Hz; shift states, wheels, what the model commands the drive (a slow
 # mean setpoint and the k_c factors) and the vehicle 100 Hz; the road schedule 10 Hz. A scenario asks for
 # more where it needs it (`recording.archive_hz`, e.g. 1 kHz half-shaft torques for shift quality). A topic
 # this table does not name is kept at the full tick rate.
@@ -110,7 +112,7 @@ TICK_NS = round(TICK_PERIOD_S * 1e9)
 # level 3 to 15 changes it by 2 %). (The blocks-only layout before, til-archive/1, without CAN frames: 192 MB
 # at these rates, 221 MB with engine/output_dyno at 500 Hz and transmission/wheels at 200 Hz.)
 DEFAULT_RATES_HZ = {
-    "input_dyno": 4000, "engine": 250, "output_dyno": 250, "transmission": 100, "wheels": 100,
+    "input_dyno": 4000, "engine": 200, "output_dyno": 200, "transmission": 100, "wheels": 100,
     "input_dyno_command": 100, "vehicle": 100, "driver": 100, "road": 10,
 }
 COMPACT_RATES_HZ = {
@@ -122,7 +124,7 @@ COMPACT_RATES_HZ = {
 # a-sample channel /til/<topic> (measured in benchmarks/README.md, "Archive layout (issue 15)": a sample message
 # costs its record header and a 16-byte message index, so 4 kHz per sample would not fit a FTP-75 in 250 MB)
 BLOCKS_ABOVE_HZ = 1000
-PLOT_HZ = 250
+PLOT_HZ = 100
 BLOCKS_SUFFIX = "_blocks"
 
 TOPICS = tuple(dict.fromkeys(s.topic for s in SIGNALS if s.topic != "clock"))

@@ -135,9 +135,9 @@ def test_a_bad_csv_request_is_a_422_naming_it(backend, finished, query, field):
 
 @pytest.fixture(scope="module")
 def mixed_rates(backend):
-    """A batch run archived with 250 Hz (engine, output_dyno: the defaults) and 50 Hz (driver, road) topics."""
+    """A batch run archived with 250 Hz (engine, output_dyno) and 50 Hz (driver, road) topics."""
     sc = {"name": "mixed-rates", "cycle": "ftp75",
-          "recording": {"rate_hz": 100, "archive_hz": {"driver": 50, "road": 50}}}
+          "recording": {"rate_hz": 100, "archive_hz": {"engine": 250, "output_dyno": 250, "driver": 50, "road": 50}}}
     r = backend.client().post("/api/runs", json={"scenario": sc, "clock": "batch", "duration_s": 3})
     assert r.status_code == 201, r.text
     run = backend.wait_run(r.json()["id"])
