@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import struct
 import subprocess
 import sys
 from pathlib import Path
@@ -11,6 +10,7 @@ from pathlib import Path
 import cantools
 import numpy as np
 from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
 
 from backend.services import archive
 from backend.services.record import record
@@ -53,37 +53,6 @@ def test_sim_out_needs_an_mcap_name(tmp_path):
 _CDR = {"float64": ("<d", 8), "int64": ("<q", 8), "int32": ("<i", 4), "uint32": ("<I", 4), "uint8": ("<B", 1)}
 
 
-def cdr_decode(schema_text: str, data: bytes) -> dict:
-    """A reader's decode of one ros2msg/CDR message from its schema text alone (what a ROS 2 tool does: fields in
-    order, each primitive aligned to its size after the 4-byte encapsulation header; `T[]` a uint32 count first,
-    `T[n]` n of them), independent of the archive's own encoder. (mcap_ros2's DecoderFactory is not installed.)"""
-    assert data[:2] == b"\x00\x01"  # CDR little endian
-    out, off = {}, 0
-    body = data[4:]
-    for line in schema_text.splitlines():
-        parts = line.split("#", 1)[0].split()
-        if not parts:
-            continue
-        typ, name = parts
-        base, _, count = typ.partition("[")
-        fmt, size = _CDR[base]
-        if count == "]":
-            off = -(-off // 4) * 4
-            (n,) = struct.unpack_from("<I", body, off)
-            off += 4
-        else:
-            n = int(count[:-1]) if count else None
-        off = -(-off // size) * size
-        if n is None:
-            (out[name],) = struct.unpack_from(fmt, body, off)
-            off += size
-        else:
-            out[name] = list(struct.unpack_from(f"<{n}{fmt[1]}", body, off))
-            off += n * size
-    assert off == len(body), "message longer than its schema"
-    return out
-
-
 def test_a_20_s_batch_archive_reads_per_sample_in_standard_tools_with_can_frames(tmp_path):
     """What Foxglove's Plot needs: every trace channel one message per sample at its documented rate, log times
     strictly rising, values equal to til sim's trace; the 4 kHz blocks beside; CAN frames of both nodes at the DBC
@@ -96,13 +65,13 @@ def test_a_20_s_batch_archive_reads_per_sample_in_standard_tools_with_can_frames
     ticks = summary["timing"]["ticks"]  # the run, its closing stop included
     start_ns = int(archive.read_metadata(path)["til.run"]["start_time_ns"])
     msgs: dict[str, list] = {}
-    with open(path, "rb") as f:
-        reader = make_reader(f)
-        for schema, channel, msg in reader.iter_messages(log_time_order=False):
-            if channel.message_encoding == "cdr":
-                m = msgs.setdefault(channel.topic, [schema, channel, [], []])
-                m[2].append(msg.log_time)
-                m[3].append(cdr_decode(schema.data.decode(), msg.data))
+    with open(path, "rb") as f:   # each message decoded by mcap_ros2's ros2msg/CDR decoder, as Foxglove does
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        cdr = [c.topic for c in reader.get_summary().channels.values() if c.message_encoding == "cdr"]
+        for schema, channel, msg, dec in reader.iter_decoded_messages(topics=cdr, log_time_order=False):
+            m = msgs.setdefault(channel.topic, [schema, channel, [], []])
+            m[2].append(msg.log_time)
+            m[3].append({k: getattr(dec, k) for k in dec.__slots__})
     layout = {c.topic: c.metadata for _, c, _, _ in msgs.values()}
     assert set(layout) == {archive.topic_path(t) for t in archive.TOPICS} | {"/til/input_dyno_blocks", "/til/can"}
     for topic, (_, channel, lts, decoded) in msgs.items():
