@@ -100,8 +100,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     plain_openapi = app.openapi
 
     def openapi() -> dict:  # FastAPI's document, plus the WebSocket it has no place for
-        doc = plain_openapi()
-        doc.setdefault("x-websocket", live_service.describe())
+        doc = plain_openapi()   # (FastAPI caches it: the WebSocket part is added once)
+        if "x-websocket" not in doc:
+            doc["x-websocket"] = live_service.describe()
         return doc
 
     app.openapi = openapi

@@ -410,6 +410,7 @@ class LiveRun(BaseModel):
     reason: str | None = None
     scenario: str | None = None
     clock: str | None = None
+    loading: LoadingProgress | None = Field(None, description="while the run loads: what it waits on")
 
 
 class LiveEstop(EstopState):

@@ -252,8 +252,8 @@ class Simulation:
 
     def __init__(self, sc: Scenario, cycle_override: str | None = None, duration_s: float | None = None,
                  record_rate_hz: float | None = None, params: ParameterSet | None = None, settle: bool = True):
-        """settle=False leaves the states at their first guess, unsettled: for compiling on them only
-        (worker/warm.py), never for a run."""
+        """settle=False leaves the states at their first guess, unsettled: for compiling on them (worker/warm.py),
+        or for a caller that calls settle_start() itself (the worker, to say it as a stage of its load)."""
         if cycle_override is not None:
             sc = sc.model_copy(update={"cycle": cycle_override, "profile": None})
         self.scenario = sc
@@ -277,9 +277,10 @@ class Simulation:
         self.tick = 0
         self._loop_args: _Loop | None = None
         if settle:
-            self._initial_state()
+            self.settle_start()
 
-    def _initial_state(self):
+    def settle_start(self) -> None:
+        """From a first guess of the scenario's initial state to its start equilibrium (runs the compiled loop)."""
         mp, bp = self.params.model, self.params.bench
         init = self.scenario.initial
         v0 = init.speed_kmh / 3.6
@@ -318,25 +319,28 @@ class Simulation:
 
             n_can = len(self.buf.ecu_tx) + len(self.buf.tcu_tx)
             bins = np.zeros(clock.N_BINS + 1, dtype=np.int64)
-            self._loop_args = _Loop(paced.make_ctl(-1, 0), np.zeros((1, N_CHANNELS)), np.zeros((1, n_can)),
+            # no end tick; a batch run's stop has no wall-clock limit
+            ctl = paced.make_ctl(-1, np.iinfo(np.int64).max)
+            self._loop_args = _Loop(ctl, np.zeros((1, N_CHANNELS)), np.zeros((1, n_can)),
                                     np.zeros((1, 3)), np.zeros(paced.N_LAT, dtype=np.int64), bins, bins.copy(),
                                     np.zeros(2, dtype=np.int64), paced.make_link(), handover.make(self.buf.ecu_rx))
         return self._loop_args
 
     def _run(self, tick0: int, n: int, decim: int, trace, row0: int, part: int, ring, safety_params, prog,
-             can_ring=None) -> int:
+             can_ring=None) -> tuple[int, int]:
+        """run_paced unpaced from tick0; (ticks run, rows written)."""
         from rt_worker.worker import paced
 
         lp = self._loop()
         ctl = lp.ctl
         ctl[paced.C_TICK], ctl[paced.C_ROWS], ctl[paced.C_STOP_AT], ctl[paced.C_PART] = tick0, row0, tick0 + n, part
-        ctl[paced.C_LIMIT_TICK] = np.iinfo(np.int64).max   # a batch run's stop has no wall-clock limit
-        return paced.run_paced(self.params.model, self.ms, self.prog if prog is None else prog, self.params.bench,
+        tick = paced.run_paced(self.params.model, self.ms, self.prog if prog is None else prog, self.params.bench,
                                self.ps, self.safety if safety_params is None else safety_params, self.safety_state,
                                self.can_e, self.can_t, self.buf, decim, trace, self.row,
                                lp.ring if ring is None else ring, lp.can_ring if can_ring is None else can_ring, ctl,
                                lp.cmds, lp.lat, lp.lat_bins,
                                lp.work_bins, lp.ts, 0, *lp.link, *lp.rx)
+        return tick - tick0, int(ctl[paced.C_ROWS]) - row0
 
     def ticks(self, tick0: int, n: int, decim: int, trace: np.ndarray, row0: int, safety_params=None,
               prog=None, can_ring: np.ndarray | None = None) -> tuple[int, int]:
@@ -346,10 +350,7 @@ class Simulation:
         TCU CAN signals at row tick % len(can_ring), as the real-time loop keeps them."""
         if n <= 0:
             return 0, 0
-        tick = self._run(tick0, n, decim, trace, row0, PART_ALL, None, safety_params, prog, can_ring)
-        from rt_worker.worker import paced
-
-        return tick - tick0, int(self._loop().ctl[paced.C_ROWS]) - row0
+        return self._run(tick0, n, decim, trace, row0, PART_ALL, None, safety_params, prog, can_ring)
 
     def tick_part(self, part: int, tick: int, ring: np.ndarray | None = None) -> None:
         """One part of tick `tick` (PART_MODEL, PART_BENCH: the plant without the CAN link model, PART_FINISH:

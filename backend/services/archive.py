@@ -568,9 +568,7 @@ def iter_topics(path, topics=None, window_s: float = 10.0) -> Iterator[dict[str,
         return out
 
     for _, channel, msg in _messages(path, list(by_channel)):
-        t = by_channel.get(channel.topic)
-        if t is None:
-            continue
+        t = by_channel[channel.topic]   # (_messages reads only these topics)
         tick = (msg.log_time - start_ns) // TICK_NS
         if hi is None:
             hi = tick + win

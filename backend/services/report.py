@@ -30,6 +30,9 @@ tr { break-inside: avoid; }
 """
 
 
+# the page runs no script and fetches nothing, whatever a value in it holds (it opens on the console's origin)
+CSP = """<meta http-equiv='Content-Security-Policy' content="default-src 'none'; style-src 'unsafe-inline'">"""
+
 def fmt(value, digits: int = 2, unit: str = "") -> str:
     """A value with its unit, HTML-escaped; "—" for none, yes/no for a flag."""
     if value is None:
@@ -202,6 +205,6 @@ def build(row: RunRow, mcap: Path) -> str:
                 ("plots", "Main channels", figures)]
     body = "".join(f"<section id='{i}'><h2>{h}</h2>{c}</section>" for i, h, c in sections)
     title = f"Run report {row.id}"
-    return (f"<!doctype html><html lang='en'><head><meta charset='utf-8'><title>{escape(title)}</title>"
+    return (f"<!doctype html><html lang='en'><head><meta charset='utf-8'>{CSP}<title>{escape(title)}</title>"
             f"<style>{CSS}</style></head><body><h1>{escape(title)}</h1><p class='sub'>{escape(row.scenario_name)}, "
             f"{escape(row.clock)} clock, report made {_when(datetime.now(UTC))}</p>{body}</body></html>")

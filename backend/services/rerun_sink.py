@@ -62,6 +62,7 @@ FLUSH_S = 2.0             # sim time buffered before a send (each send is a chun
 MAX_PENDING_ROWS = 20000  # also send when sim time stalls, so the buffer stays bounded
 SERIES_PER_SEND = 8       # rerun takes ~40 us per series and send: pieces of 8 keep each write_block short
 OPTIMIZE_TIMEOUT_S = 600.0  # `rerun rrd optimize` of the finished file (~0.1 s per 20 s of run here)
+STALE_S = 60.0              # a compaction file not written for this long was left by a backend that stopped
 LOOPBACK = "127.0.0.1"
 ALARM_LEVELS = {"warning": "WARN", "alarm": "ERROR", "shutdown": "CRITICAL"}
 _PALETTE = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
@@ -390,9 +391,16 @@ def optimizing_path(path: Path) -> Path:
 
 def wait_final(path: Path, timeout_s: float = OPTIMIZE_TIMEOUT_S) -> bool:
     """Wait until no compaction of the .rrd at path is running (a download then serves the final file); False at
-    the timeout."""
+    the timeout. A compaction file untouched for STALE_S is one a stopped backend left: removed, not waited on."""
     deadline = time.monotonic() + timeout_s
-    while optimizing_path(path).exists():
+    tmp = optimizing_path(path)
+    while tmp.exists():
+        try:
+            if time.time() - tmp.stat().st_mtime > STALE_S:
+                tmp.unlink(missing_ok=True)
+                return True
+        except FileNotFoundError:   # (done meanwhile)
+            return True
         if time.monotonic() > deadline:
             return False
         time.sleep(0.05)

@@ -106,10 +106,10 @@ class RunManager:
         self.active: ActiveRun | None = None
         self.latch = EstopLatch(db)
         self.faults: list[dict] = []  # our own faults since the last run that was filed whole (health: degraded)
+        self.watch = StateWatch(hub.loop)  # wakes GET /api/runs/{id}/wait on each state change (before the link:
+        self.stats = {"foreign_messages": 0, "trace_errors": 0}   # its callbacks reach _update)
         self._abort_left_active()
         self.link: WorkerLink = link_factory(self.on_trace, self.on_lost)
-        self.stats = {"foreign_messages": 0, "trace_errors": 0}
-        self.watch = StateWatch(hub.loop)  # wakes GET /api/runs/{id}/wait on each state change
 
     def _abort_left_active(self) -> None:
         with self.db.sessions() as s:

@@ -112,7 +112,7 @@ class WorkerRun:
         progress.stage(1)
         self.s = sim.Simulation(sc, duration_s=duration_s, settle=False)
         progress.stage(2)
-        self.s._initial_state()   # what settle=True does, said as its own stage (it runs the compiled loop first)
+        self.s.settle_start()   # what settle=True does, said as its own stage
         remote_tcu = self.bench.remote_tcu
         if can is None:
             can = BusConfig("udp_multicast") if remote_tcu else BusConfig("virtual", f"til-{id(self)}")

@@ -2,6 +2,7 @@
 back with rerun.chunk.RrdReader (decimation rows, exact sample values, min/max envelope, events, metadata); the
 server's sockets are checked in /proc/net; live data is pulled back from the server with `rerun download`."""
 
+import os
 import socket
 import subprocess
 import time
@@ -401,3 +402,17 @@ def test_a_failed_compaction_keeps_the_written_file(tmp_path, monkeypatch):
     assert st["errors"] == 1 and "optimize" in st["first_error"], st
     assert not rerun_sink.optimizing_path(path).exists()
     verify(path)
+
+
+def test_a_compaction_file_a_stopped_backend_left_is_not_waited_on(tmp_path):
+    """A download waits for a running compaction, but not for one whose backend stopped mid-way (its file no
+    longer written): that file is removed and the .rrd as written is served."""
+    path = tmp_path / "run.rrd"
+    path.write_bytes(b"rrd")
+    tmp = rerun_sink.optimizing_path(path)
+    tmp.write_bytes(b"")
+    assert rerun_sink.wait_final(path, 0.3) is False            # fresh: a compaction still running
+    old = time.time() - rerun_sink.STALE_S - 1
+    os.utime(tmp, (old, old))
+    assert rerun_sink.wait_final(path, 30.0) is True              # (a wait to the timeout would be False)
+    assert not tmp.exists() and path.read_bytes() == b"rrd"
